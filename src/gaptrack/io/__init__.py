@@ -1,0 +1,1 @@
+"""Reading and writing: table schemas, atomic Parquet files, videos and images."""

@@ -1,0 +1,256 @@
+"""Every Parquet table of gaptrack, defined once: columns, dtypes, units.
+
+``docs/formats.md`` is generated from these definitions (``python -m gaptrack.io.tables``)
+and a test keeps the two in step. Readers validate what they read and report every
+problem at once, naming the file and the columns.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from gaptrack import __version__
+from gaptrack.errors import InputError, SchemaError
+from gaptrack.io.atomic import atomic_path
+
+_DTYPES = {"int64": pa.int64(), "float64": pa.float64(), "string": pa.string(), "bool": pa.bool_()}
+
+
+@dataclass(frozen=True)
+class Column:
+    """One column: name, dtype (int64, float64, string, bool), unit and meaning."""
+
+    name: str
+    dtype: str
+    unit: str
+    description: str
+
+
+@dataclass(frozen=True)
+class TableSchema:
+    """A named table: its columns in order and what one row is."""
+
+    name: str
+    row: str
+    columns: tuple[Column, ...]
+
+    @property
+    def names(self) -> list[str]:
+        return [c.name for c in self.columns]
+
+    def arrow_schema(self) -> pa.Schema:
+        fields = [pa.field(c.name, _DTYPES[c.dtype]) for c in self.columns]
+        return pa.schema(fields, metadata={"gaptrack.table": self.name,
+                                           "gaptrack.version": __version__})
+
+    def problems(self, names: Sequence[str], types: dict[str, pa.DataType]) -> list[str]:
+        """Every mismatch between a table's columns/types and this schema."""
+        found = []
+        for col in self.columns:
+            if col.name not in names:
+                found.append(f"missing column {col.name!r} ({col.dtype}, {col.unit})")
+                continue
+            have = types[col.name]
+            want = _DTYPES[col.dtype]
+            compatible = have == want or (
+                col.dtype == "float64" and pa.types.is_integer(have)
+            ) or (col.dtype == "string" and pa.types.is_large_string(have))
+            if not compatible:
+                found.append(f"column {col.name!r} has type {have}, expected {col.dtype}")
+        return found
+
+
+def _cols(spec: str) -> tuple[Column, ...]:
+    """Parse ``name dtype unit | description`` lines (one per column)."""
+    out = []
+    for line in spec.strip().splitlines():
+        head, _, desc = line.partition("|")
+        name, dtype, unit = head.split()
+        out.append(Column(name, dtype, unit, desc.strip()))
+    return tuple(out)
+
+
+def _corner_cols(prefix: str = "") -> str:
+    lines = [f"{prefix}u{i} float64 px | corner {i} column (origin top-left, pixel centres at integers)\n"
+             f"{prefix}v{i} float64 px | corner {i} row" for i in range(4)]
+    return "\n".join(lines)
+
+
+_CAMERA_COLS = """
+camera string - | camera name
+width int64 px | image width
+height int64 px | image height
+fx float64 px | focal length along u
+fy float64 px | focal length along v
+cx float64 px | principal point u
+cy float64 px | principal point v
+skew float64 px | K[0, 1]
+k1 float64 - | radial distortion (OpenCV/Bouguet model)
+k2 float64 - | radial distortion
+p1 float64 - | tangential distortion
+p2 float64 - | tangential distortion
+k3 float64 - | radial distortion
+""" + "\n".join(
+    f"r{i}{j} float64 - | world-to-camera rotation R[{i - 1}, {j - 1}]" for i in (1, 2, 3) for j in (1, 2, 3)
+) + """
+tx float64 m | world-to-camera translation t[0]
+ty float64 m | world-to-camera translation t[1]
+tz float64 m | world-to-camera translation t[2]
+"""
+
+CAMERAS = TableSchema("cameras", "camera", _cols(_CAMERA_COLS))
+
+DETECTIONS = TableSchema("detections", "tag detected in one frame of one camera", _cols(
+    """
+source string - | image or video file the frame came from
+camera string - | camera name
+frame int64 - | frame index in the source (0-based)
+tag_id int64 - | BEEtag ID
+""" + _corner_cols() + """
+uc float64 px | tag centre column (intersection of the diagonals)
+vc float64 px | tag centre row
+hamming int64 bits | bit errors corrected when decoding
+quality float64 - | detection quality score in [0, 1]
+"""))
+
+TRUTH_TRIAL = TableSchema("truth_trial", "simulated trial (studio ground truth)", _cols("""
+trial string - | trial name
+preset string - | studio preset (animal, robot)
+fps float64 Hz | frame rate
+n_frames int64 - | frames per camera video
+gap_length_m float64 m | gap length L (inf for a cliff)
+gap_depth_m float64 m | gap depth D
+body_length_m float64 m | body length b
+hip_height_m float64 m | hinge height z_hip of the template
+t_encounter_s float64 s | time the head reaches the near edge
+speed_m_s float64 m/s | speed along the heading during the approach
+v0_m_s float64 m/s | approach speed perpendicular to the gap at encounter
+beta0_deg float64 deg | body pitch at encounter (nose up positive)
+omega0_deg_s float64 deg/s | pitch rate at encounter
+theta0_deg float64 deg | angle of incidence |yaw| at encounter
+head_bridged bool - | the head reached the far edge above surface level
+traversed bool - | the CoM reached the far side
+outcome string - | traversed or fell
+max_reach_m float64 m | how far beyond the near edge the head got before falling below surface level (NaN if it bridged)
+"""))
+
+TRUTH_BODY = TableSchema("truth_body", "frame of the simulated body (track frame)", _cols("""
+frame int64 - | frame index
+time_s float64 s | time of the frame (mid-exposure)
+com_x_m float64 m | centre of mass x
+com_y_m float64 m | centre of mass y
+com_z_m float64 m | centre of mass z
+head_x_m float64 m | head (anterior end) x
+head_y_m float64 m | head y
+head_z_m float64 m | head z
+yaw_deg float64 deg | body yaw alpha
+pitch_deg float64 deg | body pitch beta (nose up positive)
+roll_deg float64 deg | body roll gamma
+qw float64 - | body-to-world rotation quaternion (scalar first)
+qx float64 - | quaternion x
+qy float64 - | quaternion y
+qz float64 - | quaternion z
+phase string - | approach, support-loss, free-fall, recovered or landed
+"""))
+
+TRUTH_TAGS = TableSchema("truth_tags", "tag in one frame (world = track frame)", _cols("""
+frame int64 - | frame index
+tag_id int64 - | BEEtag ID
+size_m float64 m | side of the outer black square
+x_m float64 m | tag centre x
+y_m float64 m | tag centre y
+z_m float64 m | tag centre z
+qw float64 - | tag-to-world rotation quaternion (scalar first)
+qx float64 - | quaternion x
+qy float64 - | quaternion y
+qz float64 - | quaternion z
+"""))
+
+TRUTH_CORNERS = TableSchema("truth_corners", "tag projected into one camera in one frame", _cols(
+    """
+camera string - | camera name
+frame int64 - | frame index
+tag_id int64 - | BEEtag ID
+""" + _corner_cols() + """
+uc float64 px | projected tag centre column
+vc float64 px | projected tag centre row
+visible bool - | all corners inside the image, printed face toward the camera, not occluded
+"""))
+
+TABLES: dict[str, TableSchema] = {
+    s.name: s for s in (CAMERAS, DETECTIONS, TRUTH_TRIAL, TRUTH_BODY, TRUTH_TAGS, TRUTH_CORNERS)
+}
+
+
+def write_table(df: pd.DataFrame, path: str | Path, schema: TableSchema, *,
+                force: bool = True) -> Path:
+    """Validate ``df`` against ``schema`` and write it as Parquet, atomically.
+
+    Extra columns are kept after the schema's columns. Raises SchemaError listing every
+    problem if a column is missing or has the wrong type.
+    """
+    try:
+        table = pa.Table.from_pandas(df, preserve_index=False)
+    except (pa.ArrowInvalid, pa.ArrowTypeError) as err:
+        raise SchemaError(f"cannot convert to table {schema.name!r}: {err}", path=path) from err
+    _raise_problems(schema, table.schema, path)
+    extra = [n for n in table.column_names if n not in schema.names]
+    table = table.select(schema.names + extra)
+    target = pa.schema(list(schema.arrow_schema()) + [table.schema.field(n) for n in extra],
+                       metadata=schema.arrow_schema().metadata)
+    table = table.cast(target)
+    with atomic_path(path, force=force) as tmp:
+        pq.write_table(table, tmp)
+    return Path(path)
+
+
+def read_table(path: str | Path, schema: TableSchema) -> pd.DataFrame:
+    """Read a Parquet table and check it against ``schema`` (all problems at once)."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"no such {schema.name} table", path=path)
+    try:
+        table = pq.read_table(path)
+    except (pa.ArrowInvalid, OSError) as err:
+        raise InputError(f"not a readable Parquet file ({err})", path=path) from err
+    _raise_problems(schema, table.schema, path)
+    return table.to_pandas()
+
+
+def _raise_problems(schema: TableSchema, arrow: pa.Schema, path) -> None:
+    types = {f.name: f.type for f in arrow}
+    problems = schema.problems(arrow.names, types)
+    if problems:
+        raise SchemaError(
+            f"not a valid {schema.name} table: " + "; ".join(problems),
+            path=path,
+            hint="see docs/formats.md for the columns each table needs",
+        )
+
+
+def to_markdown() -> str:
+    """The body of docs/formats.md: one section and column table per schema."""
+    parts = []
+    for schema in TABLES.values():
+        parts.append(f"## `{schema.name}`\n\nOne row per {schema.row}.\n")
+        parts.append("| column | dtype | unit | meaning |\n|---|---|---|---|")
+        parts.extend(f"| `{c.name}` | {c.dtype} | {c.unit} | {c.description} |"
+                     for c in schema.columns)
+        parts.append("")
+    return "\n".join(parts)
+
+
+def float_columns(df: pd.DataFrame, names: Sequence[str]) -> np.ndarray:
+    """Columns as one float64 array of shape (rows, len(names))."""
+    return df[list(names)].to_numpy(dtype=np.float64)
+
+
+if __name__ == "__main__":
+    print(to_markdown())

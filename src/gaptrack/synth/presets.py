@@ -1,0 +1,118 @@
+"""Studio presets: the paper's animal and robot, their track, tags and cameras.
+
+Numbers follow the paper (sections 2.1-2.4): the discoid cockroach (body 5 cm, hip height
+0.5 cm, 16 mm tag, Photron cameras at 1280x1024) and the RHex-class robot (25 cm, 2.5 cm,
+50 mm tag, Fastec cameras at 1920x1080); gap depth 0.7 and 0.3 body lengths; two dorsal
+cameras above the near edge and one lateral camera, 500 frames/s, 500 us shutter.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gaptrack.errors import ConfigError
+from gaptrack.geometry.camera import Camera
+from gaptrack.template.model import PRESETS as TEMPLATE_PRESETS
+from gaptrack.template.model import TemplateBody
+
+
+@dataclass(frozen=True)
+class BodySpec:
+    """The simulated body: a box with a dorsal tag (SI units).
+
+    The body frame has its origin at the CoM, x forward, y left, z up; the head is the
+    anterior end ``(length / 2, 0, 0)``. The tag lies flat on the dorsal surface,
+    centred at ``tag_offset`` in the body frame, its front arrow along body x.
+    """
+
+    length_m: float
+    width_m: float
+    thickness_m: float
+    template: TemplateBody
+    tag_id: int
+    tag_size_m: float
+    tag_offset_m: tuple[float, float, float]
+    albedo: float = 0.25
+
+    @property
+    def head_offset(self) -> np.ndarray:
+        return np.array([self.length_m / 2.0, 0.0, 0.0])
+
+
+@dataclass(frozen=True)
+class StudioPreset:
+    """Everything that fixes a preset's scenes apart from the per-trial choices."""
+
+    name: str
+    body: BodySpec
+    width: int
+    height: int
+    gap_depth_bl: float
+    track_length_m: float = 0.90
+    track_width_m: float = 0.30
+    near_length_m: float = 0.55
+    fps: float = 500.0
+    shutter_s: float = 500e-6
+    speed_m_s: float = 0.6
+    stride_hz: float = 12.0
+    bounce_fraction: float = 0.05
+    surface_albedo: tuple[float, float] = (0.85, 0.85)
+    view_scale_m: float = 0.25
+    camera_distance_m: float = 0.55
+    distortion: tuple[float, float, float, float, float] = (-0.08, 0.02, 0.0, 0.0, 0.0)
+    lateral_distortion: tuple[float, float, float, float, float] = (0.05, 0.0, 0.0, 0.0, 0.0)
+    grid: str = "lego-grid-animal"
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def gap_depth_m(self) -> float:
+        return self.gap_depth_bl * self.body.length_m
+
+    def cameras(self) -> list[Camera]:
+        """Two dorsal cameras above the near edge and one lateral camera (track frame)."""
+        s, h = self.view_scale_m, self.camera_distance_m
+        focal = self.width * h / s
+        target = np.array([0.15 * s, 0.0, 0.0])
+        dorsal = [
+            Camera.look_at("dorsal1", [-0.10 * s, 0.30 * s, h], target, width=self.width,
+                           height=self.height, focal_px=focal, up=(1.0, 0.0, 0.0),
+                           dist=self.distortion),
+            Camera.look_at("dorsal2", [0.05 * s, -0.35 * s, 0.95 * h], target, width=self.width,
+                           height=self.height, focal_px=focal * 1.02, up=(1.0, 0.0, 0.0),
+                           dist=np.array(self.distortion) * 0.8),
+        ]
+        lateral = Camera.look_at("lateral", [0.15 * s, -1.3 * h, 0.05 * s],
+                                 [0.15 * s, 0.0, -0.12 * s], width=self.width, height=self.height,
+                                 focal_px=focal * 1.2, dist=self.lateral_distortion)
+        return [*dorsal, lateral]
+
+
+ANIMAL = StudioPreset(
+    name="animal",
+    body=BodySpec(0.05, 0.023, 0.007, TEMPLATE_PRESETS["animal"], tag_id=2615,
+                  tag_size_m=0.016, tag_offset_m=(0.0, 0.0, 0.004)),
+    width=1280, height=1024, gap_depth_bl=0.7, speed_m_s=0.6, stride_hz=14.0,
+    bounce_fraction=0.05, view_scale_m=0.25, camera_distance_m=0.55,
+)
+
+ROBOT = StudioPreset(
+    name="robot",
+    body=BodySpec(0.25, 0.16, 0.04, TEMPLATE_PRESETS["robot"], tag_id=1041,
+                  tag_size_m=0.050, tag_offset_m=(0.0, 0.0, 0.023), albedo=0.35),
+    width=1920, height=1080, gap_depth_bl=0.3, speed_m_s=1.5, stride_hz=6.0,
+    bounce_fraction=0.20, surface_albedo=(0.55, 0.9), view_scale_m=1.1,
+    camera_distance_m=1.9, grid="lego-grid-robot",
+)
+
+PRESETS: dict[str, StudioPreset] = {p.name: p for p in (ANIMAL, ROBOT)}
+
+
+def preset(name: str) -> StudioPreset:
+    """Look up a studio preset by name (``animal`` or ``robot``)."""
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ConfigError(f"unknown studio preset {name!r}",
+                          hint=f"choose one of {', '.join(PRESETS)}") from None

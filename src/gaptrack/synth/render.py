@@ -1,0 +1,698 @@
+"""Inverse-mapping renderer of planar textured quads, the synthetic studio's camera.
+
+Every image sample casts the ray through its *distorted* pixel position (the lens model
+of :class:`gaptrack.geometry.Camera` is inverted exactly), intersects the planes of the
+candidate quads and keeps the nearest hit (a per-sample z-buffer); nothing is rasterised
+as a polygon. Each pixel averages ``supersample x supersample`` samples on a regular grid
+centred in the pixel (pixel centres at integers, pixel area ``[-0.5, 0.5]^2``), i.e. a box
+filter, so the edges of a noise-free render sit where ``Camera.project`` puts them.
+
+The static scene is rendered once per camera; :meth:`Renderer.render` re-renders only the
+tiles that the moving quads may cover, with all quads, and averages the shutter samples
+(motion blur). Radiance is albedo times the quad's ``shade`` (the scene builder's
+lighting); :func:`finish` turns it into the grey levels a camera records.
+
+Geometry is evaluated per sample in float32 in the camera frame: each quad is a plane
+homography ``(a, b, z) = (p_a . d, p_b . d, c_z) / (n . d)`` of the ray ``d = (x, y, 1)``,
+with float64 coefficients. The float32 rounding moves edges by ~1e-5 px.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Collection, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy import ndimage
+
+from gaptrack.errors import GeometryError, InputError
+from gaptrack.geometry.camera import Camera
+from gaptrack.tags.codebook import TAG_CELLS, tag_image
+
+Z_NEAR_M = 1e-6
+"""Samples nearer than this (camera-frame depth, metres) are discarded."""
+
+TILE_PX = 16
+"""Side of the square pixel tiles used to cull quads and to select re-rendered regions."""
+
+_BAND_SAMPLES = 1 << 21
+_TILE_SLACK = 1e-6
+
+
+def _vector(value: ArrayLike, name: str) -> NDArray[np.float64]:
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise GeometryError(f"quad {name} must be a finite 3-vector, got shape {arr.shape}")
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class Quad:
+    """A planar textured parallelogram (world frame, metres).
+
+    Attributes
+    ----------
+    origin : ndarray, shape (3,)
+        World point at the texture's (row 0, column 0) corner.
+    axis_u : ndarray, shape (3,)
+        World vector spanning the texture columns (full width).
+    axis_v : ndarray, shape (3,)
+        World vector spanning the texture rows (full height).
+    texture : ndarray, shape (H, W)
+        Albedo in [0, 1]. Cell ``(i, j)`` covers ``origin + a axis_u + b axis_v`` for
+        ``a`` in ``[j/W, (j+1)/W)``, ``b`` in ``[i/H, (i+1)/H)`` (nearest-cell lookup).
+    shade : float
+        Lighting multiplier (radiance = albedo * shade).
+    two_sided : bool
+        If False the quad is seen only from its front, the side ``axis_v x axis_u``
+        points to; from there the texture appears unmirrored (columns along ``axis_u``
+        to the right when ``axis_v`` points down the screen). A tag's front is its
+        printed face (tag-frame +z).
+
+    Quads compare by identity.
+    """
+
+    origin: NDArray[np.float64]
+    axis_u: NDArray[np.float64]
+    axis_v: NDArray[np.float64]
+    texture: NDArray[np.float32]
+    shade: float = 1.0
+    two_sided: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("origin", "axis_u", "axis_v"):
+            object.__setattr__(self, name, _vector(getattr(self, name), name))
+        tex = np.asarray(self.texture)
+        if tex.ndim != 2 or tex.size == 0:
+            raise GeometryError(f"quad texture must be a non-empty 2-D array, got {tex.shape}")
+        tex = np.ascontiguousarray(tex, dtype=np.float32)
+        if not np.all(np.isfinite(tex)) or tex.min() < 0.0 or tex.max() > 1.0:
+            raise GeometryError("quad texture albedo must be finite and within [0, 1]")
+        tex.setflags(write=False)
+        object.__setattr__(self, "texture", tex)
+        shade = float(self.shade)
+        if not np.isfinite(shade) or shade < 0.0:
+            raise GeometryError(f"quad shade must be finite and >= 0, got {self.shade}")
+        object.__setattr__(self, "shade", shade)
+        lu, lv = np.linalg.norm(self.axis_u), np.linalg.norm(self.axis_v)
+        cross = np.linalg.norm(np.cross(self.axis_u, self.axis_v))
+        if lu == 0.0 or lv == 0.0 or cross < 1e-9 * lu * lv:
+            raise GeometryError("quad axes must be non-zero and not parallel")
+
+    @property
+    def corners(self) -> NDArray[np.float64]:
+        """World corners, shape (4, 3): texture top-left, top-right, bottom-right, bottom-left."""
+        o, u, v = self.origin, self.axis_u, self.axis_v
+        return np.stack([o, o + u, o + u + v, o + v])
+
+    @property
+    def front_normal(self) -> NDArray[np.float64]:
+        """Unit normal of the front face, ``axis_v x axis_u`` normalised, shape (3,)."""
+        n = np.cross(self.axis_v, self.axis_u)
+        return n / np.linalg.norm(n)
+
+
+def _rotation(R: ArrayLike) -> NDArray[np.float64]:
+    R = np.asarray(R, dtype=float)
+    if R.shape != (3, 3) or not np.allclose(R @ R.T, np.eye(3), atol=1e-9) or np.linalg.det(R) < 0:
+        raise GeometryError("R must be a 3x3 rotation matrix")
+    return R
+
+
+def tag_quad(
+    tag_id: int,
+    size_m: float,
+    R: ArrayLike,
+    p: ArrayLike,
+    margin_cells: int = 1,
+    shade: float = 1.0,
+    two_sided: bool = False,
+) -> Quad:
+    """The printed BEEtag ``tag_id`` of side ``size_m`` at pose ``(R, p)`` (tag to world).
+
+    The texture is ``tag_image(tag_id, margin_cells=margin_cells)``; the textured square has
+    side ``size_m * (9 + 2 m) / 9`` and is centred on ``p``. By default only the printed face
+    (tag-frame +z) is visible.
+    """
+    if not size_m > 0.0:
+        raise GeometryError(f"tag size must be positive, got {size_m}")
+    if margin_cells < 0:
+        raise GeometryError(f"margin_cells must be >= 0, got {margin_cells}")
+    R = _rotation(R)
+    p = _vector(p, "tag position")
+    texture = tag_image(tag_id, margin_cells=margin_cells).astype(np.float32)
+    side = size_m * texture.shape[0] / TAG_CELLS
+    origin = p + R @ np.array([-side / 2.0, side / 2.0, 0.0])
+    return Quad(origin, side * R[:, 0], -side * R[:, 1], texture, shade, two_sided)
+
+
+def box_quads(
+    centre: ArrayLike,
+    size: ArrayLike,
+    *,
+    R: ArrayLike | None = None,
+    albedo: float = 0.5,
+    light_dir: ArrayLike = (0.3, 0.2, 1.0),
+    ambient: float = 0.35,
+) -> list[Quad]:
+    """The six outward-facing, one-sided faces of a box of uniform albedo.
+
+    Parameters
+    ----------
+    centre : array_like, shape (3,)
+        Box centre in the world (metres).
+    size : array_like, shape (3,)
+        Edge lengths along the box axes (metres), all positive.
+    R : array_like, shape (3, 3), optional
+        Box-to-world rotation (identity: axis-aligned).
+    albedo : float
+        Albedo of every face, in [0, 1].
+    light_dir : array_like, shape (3,)
+        World direction toward a distant light.
+    ambient : float
+        Face shade is ``ambient + (1 - ambient) * max(0, normal . light)``.
+
+    Returns
+    -------
+    list of Quad
+        Faces -x, +x, -y, +y, -z, +z (box frame), each with its front facing outward.
+    """
+    centre = _vector(centre, "box centre")
+    size = np.asarray(size, dtype=float)
+    if size.shape != (3,) or not np.all(size > 0.0):
+        raise GeometryError(f"box size must be three positive lengths, got {size}")
+    R = np.eye(3) if R is None else _rotation(R)
+    light = _vector(light_dir, "light direction")
+    if np.linalg.norm(light) == 0.0:
+        raise GeometryError("light direction must be non-zero")
+    light = light / np.linalg.norm(light)
+    texture = np.full((1, 1), albedo, dtype=np.float32)
+    faces = []
+    for k in range(3):
+        i, j = (k + 1) % 3, (k + 2) % 3
+        for sign in (-1.0, 1.0):
+            normal = sign * R[:, k]
+            u = size[i] * R[:, i]
+            v = size[j] * R[:, j]
+            if np.dot(np.cross(v, u), normal) < 0.0:
+                v = -v
+            face_centre = centre + normal * size[k] / 2.0
+            shade = ambient + (1.0 - ambient) * max(0.0, float(normal @ light))
+            faces.append(Quad(face_centre - (u + v) / 2.0, u, v, texture, shade, False))
+    return faces
+
+
+@dataclass(frozen=True)
+class _Prepared:
+    """A quad in one camera's frame: the plane homography of the ray ``(x, y, 1)``."""
+
+    n: tuple[float, float, float]
+    pa: tuple[float, float, float]
+    pb: tuple[float, float, float]
+    cz: float
+    texture: NDArray[np.float32]
+    shade: float
+    bbox: tuple[float, float, float, float]
+
+
+def _clip_near(corners: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Clip a convex polygon (camera frame, (k, 3)) to ``z >= Z_NEAR_M``."""
+    out = []
+    for a, b in zip(corners, np.roll(corners, -1, axis=0), strict=True):
+        a_in, b_in = a[2] >= Z_NEAR_M, b[2] >= Z_NEAR_M
+        if a_in:
+            out.append(a)
+        if a_in != b_in:
+            s = (Z_NEAR_M - a[2]) / (b[2] - a[2])
+            out.append(a + s * (b - a))
+    return np.array(out).reshape(-1, 3)
+
+
+def _prepare(quad: Quad, camera: Camera) -> _Prepared | None:
+    """Camera-frame homography of ``quad``; None if it cannot be seen at all."""
+    o = camera.R @ quad.origin + camera.t
+    u = camera.R @ quad.axis_u
+    v = camera.R @ quad.axis_v
+    n = np.cross(u, v)
+    n_o = float(n @ o)
+    # The front normal is -n; the camera (origin) sees the front if -n . (0 - o) > 0.
+    if n_o == 0.0 or (not quad.two_sided and n_o < 0.0):
+        return None
+    visible = _clip_near(np.stack([o, o + u, o + u + v, o + v]))
+    if len(visible) == 0:
+        return None
+    xy = visible[:, :2] / visible[:, 2:]
+    nn = float(n @ n)
+    gu = np.cross(v, n) / nn
+    gv = np.cross(n, u) / nn
+    pa = n_o * gu - (gu @ o) * n
+    pb = n_o * gv - (gv @ o) * n
+    scale = 1.0 / np.linalg.norm(n)
+    return _Prepared(
+        tuple((n * scale).tolist()),
+        tuple((pa * scale).tolist()),
+        tuple((pb * scale).tolist()),
+        n_o * scale,
+        quad.texture,
+        quad.shade,
+        (xy[:, 0].min(), xy[:, 0].max(), xy[:, 1].min(), xy[:, 1].max()),
+    )
+
+
+def _distortion_and_jacobian(
+    x: NDArray, y: NDArray, dist: NDArray
+) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray, NDArray]:
+    k1, k2, p1, p2, k3 = dist
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    d_radial = k1 + r2 * (2.0 * k2 + 3.0 * r2 * k3)
+    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    jxx = radial + 2.0 * x * x * d_radial + 2.0 * p1 * y + 6.0 * p2 * x
+    jxy = 2.0 * x * y * d_radial + 2.0 * p1 * x + 2.0 * p2 * y
+    jyy = radial + 2.0 * y * y * d_radial + 6.0 * p1 * y + 2.0 * p2 * x
+    return xd, yd, jxx, jxy, jyy, jxx * jyy - jxy * jxy
+
+
+def undistort_normalized(
+    xd: ArrayLike, yd: ArrayLike, dist: ArrayLike, *, max_iter: int = 30
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Invert the ``(k1, k2, p1, p2, k3)`` distortion by vectorised Newton iteration.
+
+    Parameters
+    ----------
+    xd, yd : array_like, same shape
+        Distorted normalised coordinates.
+    dist : array_like, shape (5,)
+
+    Returns
+    -------
+    x, y : ndarray
+        Undistorted normalised coordinates, residual below 1e-12.
+
+    Raises
+    ------
+    GeometryError
+        If the lens model folds over (is not invertible) at some of the points.
+    """
+    xd = np.asarray(xd, dtype=float)
+    yd = np.asarray(yd, dtype=float)
+    dist = np.asarray(dist, dtype=float)
+    x, y = xd.copy(), yd.copy()
+    for _ in range(max_iter):
+        fx, fy, jxx, jxy, jyy, det = _distortion_and_jacobian(x, y, dist)
+        rx, ry = xd - fx, yd - fy
+        if max(np.abs(rx).max(initial=0.0), np.abs(ry).max(initial=0.0)) < 1e-12:
+            break
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = x + (jyy * rx - jxy * ry) / det
+            y = y + (jxx * ry - jxy * rx) / det
+    fx, fy, *_, det = _distortion_and_jacobian(x, y, dist)
+    residual = np.maximum(np.abs(xd - fx), np.abs(yd - fy))
+    if not np.all(residual < 1e-10) or not np.all(det > 0.0):
+        raise GeometryError(
+            "lens distortion is not invertible over the image",
+            hint="check the distortion coefficients; the model folds within the field of view",
+        )
+    return x, y
+
+
+class _RayMap:
+    """Undistorted normalised ray coordinates of a camera's supersampled pixel grid.
+
+    Stores the distortion correction ``undistorted - distorted`` (float32) at every pixel
+    centre from -1 to W (H) and interpolates it bilinearly at sub-pixel samples; the
+    distorted coordinates themselves are affine in the pixel position.
+    """
+
+    def __init__(self, camera: Camera, supersample: int):
+        self.width, self.height, self.S = camera.width, camera.height, supersample
+        K = camera.K
+        self._fx, self._fy, self._skew = K[0, 0], K[1, 1], K[0, 1]
+        self._cx, self._cy = K[0, 2], K[1, 2]
+        W, H = self.width, self.height
+        du = np.empty((H + 2, W + 2), np.float32)
+        dv = np.empty((H + 2, W + 2), np.float32)
+        x_full = np.empty((H + 2, W + 2))
+        y_full = np.empty((H + 2, W + 2))
+        cols = np.arange(-1, W + 1, dtype=float)
+        for start in range(0, H + 2, 256):
+            rows = np.arange(start - 1, min(start + 256, H + 2) - 1, dtype=float)
+            xd, yd = self._distorted(cols[None, :], rows[:, None])
+            xd, yd = np.broadcast_arrays(xd, yd)
+            x, y = undistort_normalized(xd, yd, camera.dist)
+            block = slice(start, start + len(rows))
+            du[block], dv[block] = x - xd, y - yd
+            x_full[block], y_full[block] = x, y
+        self._du, self._dv = du, dv
+        self.n_tiles = (-(-H // TILE_PX), -(-W // TILE_PX))
+        self.tile_bounds = np.stack([
+            self._tile_reduce(x_full, np.min) - _TILE_SLACK,
+            self._tile_reduce(x_full, np.max) + _TILE_SLACK,
+            self._tile_reduce(y_full, np.min) - _TILE_SLACK,
+            self._tile_reduce(y_full, np.max) + _TILE_SLACK,
+        ])
+
+    def _distorted(self, u: NDArray, v: NDArray) -> tuple[NDArray, NDArray]:
+        yd = (v - self._cy) / self._fy
+        return (u - self._cx - self._skew * yd) / self._fx, yd
+
+    def _tile_reduce(self, values: NDArray[np.float64], reduce) -> NDArray[np.float64]:
+        """Reduce ``values`` (padded grid) over each tile and its one-pixel neighbourhood."""
+        nty, ntx = self.n_tiles
+        by_col = np.stack(
+            [reduce(values[:, j * TILE_PX: min((j + 1) * TILE_PX, self.width) + 2], axis=1)
+             for j in range(ntx)], axis=1,
+        )
+        return np.stack(
+            [reduce(by_col[i * TILE_PX: min((i + 1) * TILE_PX, self.height) + 2], axis=0)
+             for i in range(nty)], axis=0,
+        )
+
+    def tiles_hit(self, bbox: tuple[float, float, float, float]) -> NDArray[np.bool_]:
+        """Tiles (nty, ntx) whose rays may fall in a normalised-coordinate bounding box."""
+        xmin, xmax, ymin, ymax = self.tile_bounds
+        return (xmax >= bbox[0]) & (xmin <= bbox[1]) & (ymax >= bbox[2]) & (ymin <= bbox[3])
+
+    def sample_positions(self, start: int, stop: int) -> NDArray[np.float64]:
+        """Sub-sample coordinates of pixels ``start..stop-1`` along one axis, shape (n*S,)."""
+        offsets = (np.arange(self.S) + 0.5) / self.S - 0.5
+        return (np.arange(start, stop, dtype=float)[:, None] + offsets).ravel()
+
+    def rays(
+        self, r0: int, r1: int, c0: int, c1: int
+    ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+        """Undistorted normalised (x, y) of the samples of pixel rows r0..r1-1, cols c0..c1-1.
+
+        Returns two float32 arrays of shape ((r1 - r0) S, (c1 - c0) S).
+        """
+        su = self.sample_positions(c0, c1)
+        sv = self.sample_positions(r0, r1)
+        i0 = np.floor(su).astype(np.intp) + 1
+        fu = (su + 1.0 - i0).astype(np.float32)
+        j0 = np.floor(sv).astype(np.intp) + 1 - r0
+        fv = (sv + 1.0 - (j0 + r0)).astype(np.float32)[:, None]
+        out = []
+        for grid in (self._du, self._dv):
+            block = grid[r0: r1 + 2]
+            along_u = block[:, i0] * (1.0 - fu) + block[:, i0 + 1] * fu
+            out.append(along_u[j0] * (1.0 - fv) + along_u[j0 + 1] * fv)
+        xd, yd = self._distorted(su[None, :], sv[:, None])
+        out[0] += xd.astype(np.float32)
+        out[1] += yd.astype(np.float32)
+        return out[0], out[1]
+
+
+def _composite(
+    quad: _Prepared,
+    x: NDArray[np.float32],
+    y: NDArray[np.float32],
+    depth: NDArray[np.float32],
+    colour: NDArray[np.float32],
+) -> None:
+    """Z-buffer one quad into ``depth``/``colour`` (in place), samples with rays ``x``, ``y``."""
+    n, pa, pb = quad.n, quad.pa, quad.pb
+    inv = x * n[0]
+    inv += y * n[1]
+    inv += n[2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        np.divide(1.0, inv, out=inv)
+        a = x * pa[0]
+        a += y * pa[1]
+        a += pa[2]
+        a *= inv
+        mask = a >= 0.0
+        mask &= a < 1.0
+        b = x * pb[0]
+        b += y * pb[1]
+        b += pb[2]
+        b *= inv
+        mask &= b >= 0.0
+        mask &= b < 1.0
+        inv *= quad.cz
+        mask &= inv > Z_NEAR_M
+        mask &= inv < depth
+    np.copyto(depth, inv, where=mask)
+    tex = quad.texture
+    if tex.size == 1:
+        np.copyto(colour, np.float32(tex[0, 0] * quad.shade), where=mask)
+        return
+    h, w = tex.shape
+    rows = np.minimum((b[mask] * h).astype(np.intp), h - 1)
+    cols = np.minimum((a[mask] * w).astype(np.intp), w - 1)
+    colour[mask] = tex[rows, cols] * np.float32(quad.shade)
+
+
+class Renderer:
+    """Renders one camera's view of a static scene plus moving quads.
+
+    Parameters
+    ----------
+    camera : Camera
+    static_quads : sequence of Quad
+        The scene that never moves; rendered once here (full frame, supersampled).
+    supersample : int
+        Samples per pixel along each axis (box filter over ``supersample**2`` samples).
+    ambient_background : float
+        Radiance of rays that hit no quad.
+    """
+
+    def __init__(
+        self,
+        camera: Camera,
+        static_quads: Sequence[Quad],
+        *,
+        supersample: int = 4,
+        ambient_background: float = 0.0,
+    ):
+        if int(supersample) != supersample or supersample < 1:
+            raise InputError(f"supersample must be a positive integer, got {supersample}")
+        if not all(isinstance(q, Quad) for q in static_quads):
+            raise InputError("static_quads must all be Quad instances")
+        self.camera = camera
+        self.supersample = int(supersample)
+        self.background = float(ambient_background)
+        self.static_quads = tuple(static_quads)
+        self._rays = _RayMap(camera, self.supersample)
+        self._static = [
+            (p, self._rays.tiles_hit(p.bbox))
+            for p in (_prepare(q, camera) for q in self.static_quads)
+            if p is not None
+        ]
+        nty, ntx = self._rays.n_tiles
+        self._static_image = self._render_tiles(0, nty, 0, ntx, [])
+        self._static_image.setflags(write=False)
+
+    @property
+    def static_image(self) -> NDArray[np.float32]:
+        """Radiance of the static scene alone, shape (H, W), read-only."""
+        return self._static_image
+
+    def render(self, dynamic: Sequence[Sequence[Quad]]) -> NDArray[np.float32]:
+        """Radiance (H, W) float32 with moving quads, averaged over the shutter samples.
+
+        Parameters
+        ----------
+        dynamic : sequence of sequence of Quad
+            ``dynamic[k]`` are the moving quads at shutter sample ``k``. Empty: the static
+            image.
+        """
+        prepared = []
+        for quads in dynamic:
+            if not all(isinstance(q, Quad) for q in quads):
+                raise InputError("dynamic quads must all be Quad instances")
+            visible = [p for p in (_prepare(q, self.camera) for q in quads) if p is not None]
+            prepared.append([(p, self._rays.tiles_hit(p.bbox)) for p in visible])
+        image = self._static_image.copy()
+        hit = [tiles for sample in prepared for _, tiles in sample]
+        if not hit:
+            return image
+        labels, _ = ndimage.label(np.logical_or.reduce(hit), structure=np.ones((3, 3)))
+        for rows, cols in ndimage.find_objects(labels):
+            r0, c0 = rows.start * TILE_PX, cols.start * TILE_PX
+            patch = self._render_tiles(rows.start, rows.stop, cols.start, cols.stop, prepared)
+            image[r0: r0 + patch.shape[0], c0: c0 + patch.shape[1]] = patch
+        return image
+
+    def _render_tiles(
+        self,
+        ty0: int,
+        ty1: int,
+        tx0: int,
+        tx1: int,
+        dynamic: list[list[tuple[_Prepared, NDArray[np.bool_]]]],
+    ) -> NDArray[np.float32]:
+        """Radiance of tiles rows ty0..ty1-1, cols tx0..tx1-1, in bands bounded in memory."""
+        S = self.supersample
+        c0, c1 = tx0 * TILE_PX, min(tx1 * TILE_PX, self.camera.width)
+        band = max(1, _BAND_SAMPLES // ((c1 - c0) * S * S * TILE_PX))
+        out = []
+        for by0 in range(ty0, ty1, band):
+            by1 = min(by0 + band, ty1)
+            r0, r1 = by0 * TILE_PX, min(by1 * TILE_PX, self.camera.height)
+            x, y = self._rays.rays(r0, r1, c0, c1)
+            tiles = (slice(by0, by1), slice(tx0, tx1))
+            depth = np.full(x.shape, np.inf, np.float32)
+            colour = np.full(x.shape, self.background, np.float32)
+            for quad, hit in self._static:
+                self._composite_hit(quad, hit[tiles], (r0, c0), x, y, depth, colour)
+            if dynamic:
+                total = np.zeros_like(colour)
+                for sample in dynamic:
+                    active = [(q, hit[tiles]) for q, hit in sample if hit[tiles].any()]
+                    if not active:
+                        total += colour
+                        continue
+                    d, c = depth.copy(), colour.copy()
+                    for quad, hit in active:
+                        self._composite_hit(quad, hit, (r0, c0), x, y, d, c)
+                    total += c
+                colour = total / np.float32(len(dynamic))
+            h, w = r1 - r0, c1 - c0
+            out.append(colour.reshape(h, S, w, S).mean(axis=(1, 3), dtype=np.float32))
+        return np.concatenate(out, axis=0)
+
+    def _composite_hit(
+        self,
+        quad: _Prepared,
+        hit: NDArray[np.bool_],
+        corner: tuple[int, int],
+        x: NDArray[np.float32],
+        y: NDArray[np.float32],
+        depth: NDArray[np.float32],
+        colour: NDArray[np.float32],
+    ) -> None:
+        """Composite ``quad`` over the bounding rectangle of its ``hit`` tiles in a band."""
+        rows = np.flatnonzero(hit.any(axis=1))
+        if len(rows) == 0:
+            return
+        cols = np.flatnonzero(hit.any(axis=0))
+        step = TILE_PX * self.supersample
+        r0, r1 = rows[0] * step, (rows[-1] + 1) * step
+        c0, c1 = cols[0] * step, (cols[-1] + 1) * step
+        sl = (slice(r0, r1), slice(c0, c1))
+        _composite(quad, x[sl], y[sl], depth[sl], colour[sl])
+
+    def occluded(
+        self,
+        points_world: ArrayLike,
+        ignore: Collection[Quad] = (),
+        extra: Sequence[Quad] = (),
+        *,
+        tolerance_m: float = 1e-6,
+    ) -> NDArray[np.bool_]:
+        """Whether the segment from the camera centre to each point is blocked.
+
+        Parameters
+        ----------
+        points_world : array_like, shape (N, 3)
+        ignore : collection of Quad
+            Static quads not to test (by identity), e.g. the surface a point lies on.
+        extra : sequence of Quad
+            Further occluders, e.g. the moving body at this instant.
+        tolerance_m : float
+            Hits closer than this to the point (along the segment, metres) do not count.
+
+        Returns
+        -------
+        ndarray of bool, shape (N,)
+            One-sided quads block only when the camera sees their front, as in the render.
+        """
+        points = np.asarray(points_world, dtype=float)
+        if points.ndim != 2 or points.shape[1] != 3:
+            raise GeometryError(f"points must have shape (N, 3), got {points.shape}")
+        ignored = {id(q) for q in ignore}
+        centre = self.camera.centre
+        seg = points - centre
+        length = np.linalg.norm(seg, axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            limit = 1.0 - tolerance_m / length
+        blocked = np.zeros(len(points), bool)
+        for quad in [*(q for q in self.static_quads if id(q) not in ignored), *extra]:
+            n = np.cross(quad.axis_u, quad.axis_v)
+            to_origin = quad.origin - centre
+            if not quad.two_sided and n @ to_origin < 0.0:
+                continue
+            nn = n @ n
+            with np.errstate(divide="ignore", invalid="ignore"):
+                lam = (n @ to_origin) / (seg @ n)
+                rel = lam[:, None] * seg - to_origin
+                a = rel @ (np.cross(quad.axis_v, n) / nn)
+                b = rel @ (np.cross(n, quad.axis_u) / nn)
+                blocked |= (lam > 0.0) & (lam < limit) & (a >= 0) & (a < 1) & (b >= 0) & (b < 1)
+        return blocked
+
+
+def vignetting_field(width: int, height: int, vignetting: float) -> NDArray[np.float64]:
+    """Smooth cos^4 falloff, 1 at the image centre and ``1 - vignetting`` at the corners.
+
+    ``(1 + (r / F)^2)^-2`` with ``r`` the distance from the centre in pixels and ``F`` chosen
+    to meet the corner value. Shape (height, width).
+    """
+    if not 0.0 <= vignetting < 1.0:
+        raise InputError(f"vignetting must be in [0, 1), got {vignetting}")
+    v, u = np.mgrid[0:height, 0:width]
+    r2 = (u - (width - 1) / 2.0) ** 2 + (v - (height - 1) / 2.0) ** 2
+    corner2 = ((width - 1) / 2.0) ** 2 + ((height - 1) / 2.0) ** 2
+    k = ((1.0 - vignetting) ** -0.5 - 1.0) / max(corner2, 1.0)
+    return (1.0 + k * r2) ** -2
+
+
+def finish(
+    radiance: ArrayLike,
+    *,
+    rng: np.random.Generator,
+    noise_sigma: float = 0.0,
+    vignetting: float = 0.0,
+    gain: float = 1.0,
+    lighting_gradient: ArrayLike | None = None,
+    bit_depth: int = 8,
+) -> NDArray[np.unsignedinteger]:
+    """Grey levels a camera records for a radiance image.
+
+    Parameters
+    ----------
+    radiance : array_like, shape (H, W)
+        Radiance, 1 = full scale.
+    rng : numpy.random.Generator
+        Source of the sensor noise.
+    noise_sigma : float
+        Standard deviation of additive Gaussian noise, in 8-bit grey levels.
+    vignetting : float
+        Fractional darkening at the image corners (:func:`vignetting_field`).
+    gain : float
+        Multiplier on the radiance.
+    lighting_gradient : array_like, broadcastable to (H, W), optional
+        Smooth multiplicative field (uneven light).
+    bit_depth : int
+        1 to 16; uint8 output up to 8 bits, uint16 above.
+
+    Returns
+    -------
+    ndarray, shape (H, W)
+        ``round(clip(radiance * gain * field * vignetting * (2^bits - 1) + noise))``.
+    """
+    image = np.asarray(radiance, dtype=float)
+    if image.ndim != 2:
+        raise InputError(f"radiance must be a 2-D image, got shape {image.shape}")
+    if not 1 <= bit_depth <= 16:
+        raise InputError(f"bit_depth must be in 1..16, got {bit_depth}")
+    if noise_sigma < 0.0:
+        raise InputError(f"noise_sigma must be >= 0, got {noise_sigma}")
+    levels = 2**bit_depth - 1
+    image = image * (gain * levels)
+    if lighting_gradient is not None:
+        field = np.asarray(lighting_gradient, dtype=float)
+        try:
+            image = image * np.broadcast_to(field, image.shape)
+        except ValueError:
+            raise InputError(
+                f"lighting_gradient of shape {field.shape} does not fit an image of {image.shape}"
+            ) from None
+    if vignetting:
+        image *= vignetting_field(image.shape[1], image.shape[0], vignetting)
+    if noise_sigma:
+        image += rng.normal(0.0, noise_sigma * levels / 255.0, image.shape)
+    dtype = np.uint8 if bit_depth <= 8 else np.uint16
+    return np.clip(np.rint(image), 0, levels).astype(dtype)

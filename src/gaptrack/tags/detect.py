@@ -1,0 +1,426 @@
+"""Single-frame BEEtag detection with sub-pixel corners and no threshold tuning.
+
+Algorithm
+---------
+1. **Grey conversion.** uint8 grey is used as is; BGR(A) colour is converted with
+   OpenCV's luma weights; uint16 is scaled to 8 bits from its bit depth (the smallest of
+   8, 10, 12, 14 or 16 bits that holds the frame's maximum), so 10/12-bit camera data is
+   not crushed into the bottom of the range.
+2. **Candidates.** The outer black square of a tag is darker than the white paper around
+   it, whatever the illumination, so the image is binarised with a local-mean adaptive
+   threshold (box filter, i.e. O(1) per pixel): a pixel is dark if it lies more than ``C``
+   below the mean of its neighbourhood. ``C`` is not tuned by hand: it is
+   ``max(6, 3.5 sigma)`` where ``sigma`` is the frame's pixel noise, estimated robustly
+   from the median absolute difference of horizontally adjacent pixels, so noisy frames do
+   not flood the contour stage with speckles. Large tags, whose black ring is wider than
+   the neighbourhood, keep a closed dark band along the ring's outer edge, so one block size
+   serves all sizes. When ``min_side_px`` allows it (tags of at least 24 px), the search
+   runs on a 2x or 4x area-downscaled image, which is where the time goes; everything after
+   runs at full resolution. Outer boundaries of dark components (``RETR_CCOMP``, so tags on
+   a dark insect, inside a hole of another component, are found) are approximated by
+   polygons; convex quadrilaterals of plausible size and shape are candidates.
+3. **Sub-pixel corners.** Each side of the candidate is refined on the full-resolution
+   image: intensity profiles are sampled (bilinear, ``cv2.remap``, all candidates at once)
+   along the outward normal at many points of the side, away from the corners; the edge
+   position on each profile is the centroid of the positive (dark-to-bright outward)
+   derivative, which ignores the opposite-sign edges of the white ring inside and of a
+   dark background outside; a weighted total-least-squares line, with outliers rejected,
+   is fitted to each side and neighbouring lines are intersected. This is repeated with a
+   narrower window. Using whole edges rather than the corner neighbourhood keeps the
+   corners accurate under blur, where ``cv2.cornerSubPix`` is pulled toward the tag.
+4. **Verification and bits.** A homography maps the refined corners to the 9x9 cell grid;
+   3x3 points in the central half of each cell are sampled bilinearly and averaged. The
+   tag's own threshold is the midpoint of the mean black-ring and mean white-ring cell
+   intensities; every black-ring cell must be below it, every white-ring cell above it,
+   and the ring contrast must clearly exceed the noise. The 5x5 code is decoded with
+   :meth:`Codebook.decode_many` (rotation-aware), correcting at most
+   ``codebook.max_correctable`` bit errors, and only in cells whose mean lies close to the
+   threshold (a confidently read bit is never flipped), so a wrong ID needs several
+   confident misreads plus a perfect ring. Corners are then rotated so that corner 0 is
+   the canonical top-left (``docs/conventions.md``).
+5. **De-duplication.** Detections whose centres lie within half a side of a better one
+   are dropped.
+
+``quality`` is ``clip(0.5 + 0.5 m, 0, 1)`` where ``m`` is the smallest signed margin, over
+all 81 cells, of the cell mean from the tag threshold toward its expected colour, in units
+of half the ring contrast: 1 for a crisp tag, 0.5 when some cell sits on the threshold,
+below 0.5 only when a bit was corrected.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from gaptrack.errors import ConfigError, InputError
+from gaptrack.tags.codebook import TAG_CELLS, Codebook, printed_code
+
+__all__ = ["Detection", "detect", "to_grey"]
+
+_BLOCK = 13  # adaptive-threshold neighbourhood at the search scale, px
+_MIN_C = 6.0  # smallest adaptive-threshold offset, grey levels
+_SUB = np.array([-0.25, 0.0, 0.25])  # sample offsets inside a cell, cells
+_EDGE_T = np.linspace(0.12, 0.88, 24)  # sample positions along a side (fraction)
+_PROFILE_N = 25  # samples along each edge-normal profile
+
+
+@dataclass(frozen=True)
+class Detection:
+    """One decoded tag.
+
+    Attributes
+    ----------
+    tag_id : int
+        Decoded BEEtag ID.
+    corners : ndarray, shape (4, 2)
+        Outer corners of the black square, px (``u``, ``v``), in the order of
+        ``docs/conventions.md``: 0 top-left (rear-left) of the canonical image,
+        1 front-left, 2 front-right, 3 rear-right.
+    hamming : int
+        Bit errors corrected.
+    quality : float
+        0..1, from the worst cell's margin to the tag threshold (see module notes).
+    """
+
+    tag_id: int
+    corners: NDArray[np.float64]
+    hamming: int
+    quality: float
+
+    @property
+    def centre(self) -> NDArray[np.float64]:
+        """Intersection of the diagonals, shape (2,)."""
+        return _diagonal_intersection(self.corners[None])[0]
+
+    @property
+    def front_direction(self) -> NDArray[np.float64]:
+        """Unit vector from the centre toward the midpoint of the front edge, shape (2,)."""
+        d = 0.5 * (self.corners[1] + self.corners[2]) - self.centre
+        return d / np.linalg.norm(d)
+
+
+def _diagonal_intersection(quads: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Intersection of the diagonals 0-2 and 1-3 of quads (N, 4, 2), shape (N, 2)."""
+    p, r = quads[:, 0], quads[:, 2] - quads[:, 0]
+    q, s = quads[:, 1], quads[:, 3] - quads[:, 1]
+    cross = r[:, 0] * s[:, 1] - r[:, 1] * s[:, 0]
+    qp = q - p
+    t = (qp[:, 0] * s[:, 1] - qp[:, 1] * s[:, 0]) / cross
+    return p + t[:, None] * r
+
+
+def to_grey(image: NDArray) -> NDArray[np.uint8]:
+    """Convert a frame to 2-D uint8 grey.
+
+    Parameters
+    ----------
+    image : ndarray
+        (H, W) or (H, W, 1) grey, or (H, W, 3) BGR / (H, W, 4) BGRA colour; uint8 or
+        uint16 (scaled from its bit depth, see module notes).
+
+    Raises
+    ------
+    InputError
+        For any other array kind, shape or dtype, or an empty image.
+    """
+    if not isinstance(image, np.ndarray):
+        raise InputError(f"expected a numpy image array, got {type(image).__name__}")
+    if image.size == 0:
+        raise InputError(f"image is empty (shape {image.shape})")
+    if image.dtype not in (np.uint8, np.uint16):
+        raise InputError(
+            f"unsupported image dtype {image.dtype}",
+            hint="pass uint8 or uint16 pixels (convert float images explicitly)",
+        )
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
+    if image.ndim == 3 and image.shape[2] not in (3, 4) or image.ndim not in (2, 3):
+        raise InputError(
+            f"unsupported image shape {image.shape}",
+            hint="pass a (H, W) grey or (H, W, 3) BGR image",
+        )
+    if image.dtype == np.uint16:
+        peak = int(image.max())
+        bits = next(b for b in (8, 10, 12, 14, 16) if peak < (1 << b))
+        image = cv2.convertScaleAbs(image, alpha=255.0 / ((1 << bits) - 1))
+    if image.ndim == 3:
+        code = cv2.COLOR_BGR2GRAY if image.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
+        image = cv2.cvtColor(image, code)
+    return np.ascontiguousarray(image)
+
+
+def _noise_sigma(grey: NDArray[np.uint8]) -> float:
+    """Robust pixel-noise estimate from adjacent-pixel differences, grey levels."""
+    rows = grey[:: max(1, grey.shape[0] // 128)].astype(np.int16)
+    diff = np.abs(np.diff(rows, axis=1)).ravel()
+    if diff.size == 0:
+        return 0.0
+    cdf = np.cumsum(np.bincount(diff, minlength=256))
+    mad = float(np.searchsorted(cdf, 0.5 * cdf[-1]))
+    return 1.4826 * mad / np.sqrt(2.0)
+
+
+def _candidates(
+    grey: NDArray[np.uint8], threshold: float | None, min_side_px: float, c_offset: float
+) -> NDArray[np.float64]:
+    """Convex dark quadrilaterals, shape (N, 4, 2), px at full resolution, clockwise."""
+    scale = 1
+    while scale < 4 and min_side_px / (2 * scale) >= 12.0:
+        scale *= 2
+    small = grey
+    if scale > 1:
+        h, w = grey.shape
+        small = cv2.resize(grey, (w // scale, h // scale), interpolation=cv2.INTER_AREA)
+    if threshold is None:
+        binary = cv2.adaptiveThreshold(
+            small, 255, cv2.ADAPTIVE_THRESH_MEAN_C, cv2.THRESH_BINARY_INV, _BLOCK, c_offset
+        )
+    else:
+        _, binary = cv2.threshold(small, threshold * 255.0, 255, cv2.THRESH_BINARY_INV)
+    contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        return np.empty((0, 4, 2))
+    min_side = min_side_px / scale
+    min_len = 2.6 * min_side
+    outer = hierarchy[0, :, 3] < 0
+    quads = []
+    for c, is_outer in zip(contours, outer, strict=True):
+        if not is_outer or len(c) < min_len:
+            continue
+        approx = cv2.approxPolyDP(c, 0.04 * len(c) + 0.5, True)
+        if len(approx) != 4 or not cv2.isContourConvex(approx):
+            continue
+        quads.append(approx[:, 0, :])
+    if not quads:
+        return np.empty((0, 4, 2))
+    q = np.asarray(quads, dtype=np.float64)
+    sides = np.linalg.norm(q - np.roll(q, -1, axis=1), axis=2)
+    keep = (sides.min(1) >= 0.8 * min_side) & (sides.min(1) >= 0.25 * sides.max(1))
+    q = q[keep]
+    # clockwise on screen (v down) means a positive shoelace sum
+    area = np.sum(q[:, :, 0] * np.roll(q[:, :, 1], -1, 1) - np.roll(q[:, :, 0], -1, 1) * q[:, :, 1], 1)
+    q[area < 0] = q[area < 0, ::-1]
+    # contour points are centres of the outermost dark pixels; the edge lies ~half a
+    # pixel further out, then map pixel centres of the search scale to full resolution
+    centre = q.mean(1, keepdims=True)
+    radial = q - centre
+    q = centre + radial * (1 + 0.7 / np.maximum(np.linalg.norm(radial, axis=2, keepdims=True), 1))
+    return scale * (q + 0.5) - 0.5
+
+
+def _sample(grey: NDArray[np.uint8], pts: NDArray[np.float64]) -> NDArray[np.float32]:
+    """Bilinear samples of ``grey`` at points (..., 2), shape (...)."""
+    flat = pts.reshape(-1, 2).astype(np.float32)
+    n = flat.shape[0]
+    width = 1024
+    rows = -(-n // width)
+    mapx = np.full(rows * width, -10.0, dtype=np.float32)
+    mapy = np.full(rows * width, -10.0, dtype=np.float32)
+    mapx[:n], mapy[:n] = flat[:, 0], flat[:, 1]
+    out = cv2.remap(
+        grey,
+        mapx.reshape(rows, width),
+        mapy.reshape(rows, width),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
+    return out.ravel()[:n].astype(np.float32).reshape(pts.shape[:-1])
+
+
+def _refine(
+    grey: NDArray[np.uint8], quads: NDArray[np.float64], iterations: int = 3
+) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """Fit lines to the four edges of quads (N, 4, 2); refined quads and a validity mask."""
+    q = quads.copy()
+    ok = np.ones(len(q), dtype=bool)
+    u = np.linspace(0.0, 1.0, _PROFILE_N)
+    for it in range(iterations):
+        a, b = q, np.roll(q, -1, axis=1)  # side k runs from corner k to corner k+1
+        length = np.linalg.norm(b - a, axis=2, keepdims=True)  # (N, 4, 1)
+        d = (b - a) / np.maximum(length, 1e-9)
+        n = np.stack([d[..., 1], -d[..., 0]], axis=-1)  # outward for clockwise quads
+        cell = length / TAG_CELLS
+        if it == 0:
+            lo, hi = -1.0 * cell, 1.0 * cell
+        else:
+            lo, hi = -np.minimum(0.5 * cell, 3.0), np.minimum(0.8 * cell, 3.0)
+        offs = lo + (hi - lo) * u  # (N, 4, M)
+        base = a[:, :, None, :] + _EDGE_T[None, None, :, None] * (b - a)[:, :, None, :]
+        pts = base[:, :, :, None, :] + offs[:, :, None, :, None] * n[:, :, None, None, :]
+        prof = _sample(grey, pts)  # (N, 4, K, M)
+        grad = np.clip(np.diff(prof, axis=-1), 0.0, None)
+        mid = 0.5 * (offs[..., 1:] + offs[..., :-1])  # (N, 4, M-1)
+        wsum = grad.sum(-1)  # (N, 4, K)
+        edge = (grad * mid[:, :, None, :]).sum(-1) / np.maximum(wsum, 1e-6)
+        p = base + edge[..., None] * n[:, :, None, :]
+        w = wsum * (wsum > 0.3 * np.median(wsum, axis=2, keepdims=True))
+        normal, dist = _fit_lines(p, w)
+        # drop outliers (occlusion, clutter) and refit
+        resid = np.abs((p * normal[:, :, None, :]).sum(-1) - dist[..., None])
+        mad = np.median(resid, axis=2, keepdims=True)
+        w = w * (resid <= np.maximum(3.0 * 1.4826 * mad, 0.3))
+        normal, dist = _fit_lines(p, w)
+        new = _intersect(normal, dist)
+        good = np.isfinite(new).all((1, 2)) & (w > 0).sum(2).min(1).astype(bool)
+        move = np.linalg.norm(new - q, axis=2).max(1)
+        good &= move < 1.5 * cell[:, :, 0].min(1) + 1.0
+        ok &= good
+        q = np.where(good[:, None, None], new, q)
+    return q, ok
+
+
+def _fit_lines(
+    p: NDArray[np.float64], w: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Weighted TLS lines through points (N, 4, K, 2): unit normals (N, 4, 2), offsets (N, 4)."""
+    ws = np.maximum(w.sum(-1, keepdims=True), 1e-12)
+    c = (p * w[..., None]).sum(2) / ws
+    r = p - c[:, :, None, :]
+    sxx = (w * r[..., 0] ** 2).sum(-1)
+    syy = (w * r[..., 1] ** 2).sum(-1)
+    sxy = (w * r[..., 0] * r[..., 1]).sum(-1)
+    theta = 0.5 * np.arctan2(2 * sxy, sxx - syy)  # direction of the line
+    normal = np.stack([-np.sin(theta), np.cos(theta)], axis=-1)
+    return normal, (normal * c).sum(-1)
+
+
+def _intersect(normal: NDArray[np.float64], dist: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Corner k = intersection of side k-1 and side k lines, shape (N, 4, 2)."""
+    n1, d1 = np.roll(normal, 1, axis=1), np.roll(dist, 1, axis=1)
+    det = n1[..., 0] * normal[..., 1] - n1[..., 1] * normal[..., 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = (d1 * normal[..., 1] - dist * n1[..., 1]) / det
+        y = (n1[..., 0] * dist - normal[..., 0] * d1) / det
+    return np.stack([x, y], axis=-1)
+
+
+def _homographies(quads: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Homographies (N, 3, 3) from cell coordinates [0, 9]^2 to the image quads (N, 4, 2)."""
+    src = np.array([[0, 0], [TAG_CELLS, 0], [TAG_CELLS, TAG_CELLS], [0, TAG_CELLS]], np.float32)
+    return np.stack([cv2.getPerspectiveTransform(src, qd.astype(np.float32)) for qd in quads])
+
+
+_RING_BLACK = np.zeros((TAG_CELLS, TAG_CELLS), dtype=bool)
+_RING_BLACK[[0, -1], :] = _RING_BLACK[:, [0, -1]] = True
+_RING_WHITE = np.zeros_like(_RING_BLACK)
+_RING_WHITE[1:-1, 1:-1] = True
+_RING_WHITE[2:-2, 2:-2] = False
+
+
+def _cell_means(grey: NDArray[np.uint8], quads: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Mean of 3x3 samples in the central half of each cell, shape (N, 9, 9)."""
+    g = (np.arange(TAG_CELLS)[:, None] + 0.5 + _SUB[None, :]).ravel()  # (27,)
+    gx, gy = np.meshgrid(g, g)
+    src = np.stack([gx, gy, np.ones_like(gx)], axis=-1)  # (27, 27, 3)
+    dst = np.einsum("nij,yxj->nyxi", _homographies(quads), src)
+    pts = dst[..., :2] / dst[..., 2:3]
+    vals = _sample(grey, pts).astype(np.float64)  # (N, 27, 27)
+    return vals.reshape(-1, TAG_CELLS, 3, TAG_CELLS, 3).mean(axis=(2, 4))
+
+
+def detect(
+    image: NDArray,
+    *,
+    codebook: Codebook | str = "master",
+    threshold: float | None = None,
+    min_side_px: float = 10.0,
+    max_errors: int | None = None,
+    refine: bool = True,
+) -> list[Detection]:
+    """Detect and decode the BEEtags in one frame.
+
+    Parameters
+    ----------
+    image : ndarray
+        (H, W) grey or (H, W, 3) BGR frame, uint8 or uint16.
+    codebook : Codebook or str
+        IDs in use, or the name of a standard list.
+    threshold : float, optional
+        Manual global binarisation threshold for the candidate search, as a fraction
+        0..1 of full scale (the MATLAB BEEtag convention). Default: automatic adaptive
+        thresholding. Bits are always read with each tag's own threshold.
+    min_side_px : float
+        Smallest tag side to look for, px; larger values let the search run downscaled.
+    max_errors : int, optional
+        Bit errors to correct, capped at ``codebook.max_correctable`` (the default).
+    refine : bool
+        Sub-pixel edge-fit corners (default); if False, contour-polygon corners.
+
+    Returns
+    -------
+    list of Detection
+        One per tag, sorted by ID.
+    """
+    if isinstance(codebook, str):
+        codebook = Codebook.named(codebook)
+    if threshold is not None and not 0.0 < threshold < 1.0:
+        raise ConfigError(f"threshold must lie strictly between 0 and 1, got {threshold}")
+    if not min_side_px > 0:
+        raise ConfigError(f"min_side_px must be positive, got {min_side_px}")
+    if max_errors is not None and max_errors < 0:
+        raise ConfigError(f"max_errors must be >= 0, got {max_errors}")
+    grey = to_grey(image)
+    if min(grey.shape) < 8:
+        return []
+    sigma = _noise_sigma(grey)
+    quads = _candidates(grey, threshold, float(min_side_px), max(_MIN_C, 3.5 * sigma))
+    if len(quads) == 0:
+        return []
+    if refine:
+        quads, ok = _refine(grey, quads)
+        quads = quads[ok]
+    sides = np.linalg.norm(quads - np.roll(quads, -1, axis=1), axis=2)
+    quads = quads[sides.min(1) >= min_side_px]
+    if len(quads) == 0:
+        return []
+    return _decode(grey, quads, codebook, max_errors, sigma)
+
+
+def _decode(
+    grey: NDArray[np.uint8],
+    quads: NDArray[np.float64],
+    codebook: Codebook,
+    max_errors: int | None,
+    sigma: float,
+) -> list[Detection]:
+    """Verify rings, read and decode bits of quads (N, 4, 2); de-duplicated detections."""
+    cells = _cell_means(grey, quads)
+    black = cells[:, _RING_BLACK].mean(1)
+    white = cells[:, _RING_WHITE].mean(1)
+    thr = 0.5 * (black + white)
+    half = 0.5 * (white - black)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        margin = (cells - thr[:, None, None]) / half[:, None, None]  # >0 white, <0 black
+    valid = (
+        (white - black > max(10.0, 6.0 * sigma))
+        & (margin[:, _RING_BLACK] < 0).all(1)
+        & (margin[:, _RING_WHITE] > 0).all(1)
+    )
+    idx = np.flatnonzero(valid)
+    if idx.size == 0:
+        return []
+    code_margin = margin[idx, 2:-2, 2:-2]
+    bits = (code_margin > 0).astype(np.uint8)
+    decoded = codebook.decode_many(bits, max_errors)
+    found: list[tuple[float, int, Detection]] = []
+    for k, dec, m, cm in zip(idx, decoded, margin[idx], code_margin, strict=True):
+        if not dec.valid:
+            continue
+        expected = np.rot90(printed_code(dec.tag_id), dec.rotation)
+        signed = np.where(expected == 1, cm, -cm)
+        if dec.hamming and signed.min() < -0.5:
+            continue  # never flip a confidently read bit
+        worst = min(float(signed.min()), float(-m[_RING_BLACK].max()), float(m[_RING_WHITE].min()))
+        corners = np.roll(quads[k], dec.rotation, axis=0)
+        det = Detection(dec.tag_id, corners, dec.hamming, float(np.clip(0.5 + 0.5 * worst, 0, 1)))
+        found.append((det.quality, -dec.hamming, det))
+    found.sort(key=lambda f: (f[0], f[1]), reverse=True)
+    kept: list[Detection] = []
+    for _, _, det in found:
+        side = np.linalg.norm(det.corners - np.roll(det.corners, -1, axis=0), axis=1).mean()
+        if all(np.linalg.norm(det.centre - o.centre) > 0.5 * side for o in kept):
+            kept.append(det)
+    return sorted(kept, key=lambda d: d.tag_id)
