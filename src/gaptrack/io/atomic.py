@@ -14,6 +14,9 @@ from pathlib import Path
 
 from gaptrack.errors import InputError, OutputExistsError
 
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
 
 def check_writable(path: str | Path, *, force: bool) -> Path:
     """Refuse to overwrite ``path`` without ``force``; create its parent folder."""
@@ -43,6 +46,7 @@ def atomic_path(path: str | Path, *, force: bool = True) -> Iterator[Path]:
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        os.chmod(tmp_path, 0o666 & ~_UMASK)
         os.replace(tmp_path, path)
     except OSError as err:
         tmp_path.unlink(missing_ok=True)

@@ -59,8 +59,8 @@ class StudioPreset:
     stride_hz: float = 12.0
     bounce_fraction: float = 0.05
     surface_albedo: tuple[float, float] = (0.85, 0.85)
-    view_scale_m: float = 0.25
-    camera_distance_m: float = 0.55
+    view_scale_m: float = 0.30
+    camera_distance_m: float = 0.70
     distortion: tuple[float, float, float, float, float] = (-0.08, 0.02, 0.0, 0.0, 0.0)
     lateral_distortion: tuple[float, float, float, float, float] = (0.05, 0.0, 0.0, 0.0, 0.0)
     grid: str = "lego-grid-animal"
@@ -83,9 +83,12 @@ class StudioPreset:
                            height=self.height, focal_px=focal * 1.02, up=(1.0, 0.0, 0.0),
                            dist=np.array(self.distortion) * 0.8),
         ]
-        lateral = Camera.look_at("lateral", [0.15 * s, -1.3 * h, 0.05 * s],
-                                 [0.15 * s, 0.0, -0.12 * s], width=self.width, height=self.height,
-                                 focal_px=focal * 1.2, dist=self.lateral_distortion)
+        # the lateral camera looks across the track from 30 degrees above the surface,
+        # so that it also sees the tags on the body and on the calibration grid
+        lateral = Camera.look_at("lateral", [0.15 * s, -1.15 * h, 0.66 * h],
+                                 [0.15 * s, 0.0, -0.05 * s], width=self.width,
+                                 height=self.height, focal_px=focal * 1.25,
+                                 dist=self.lateral_distortion)
         return [*dorsal, lateral]
 
 
@@ -94,7 +97,7 @@ ANIMAL = StudioPreset(
     body=BodySpec(0.05, 0.023, 0.007, TEMPLATE_PRESETS["animal"], tag_id=2615,
                   tag_size_m=0.016, tag_offset_m=(0.0, 0.0, 0.004)),
     width=1280, height=1024, gap_depth_bl=0.7, speed_m_s=0.6, stride_hz=14.0,
-    bounce_fraction=0.05, view_scale_m=0.25, camera_distance_m=0.55,
+    bounce_fraction=0.05, view_scale_m=0.30, camera_distance_m=0.70,
 )
 
 ROBOT = StudioPreset(

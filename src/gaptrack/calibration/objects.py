@@ -1,0 +1,171 @@
+"""Calibration objects: Lego-brick grids described in Lego units, and plain point lists.
+
+A Lego grid file (TOML, see ``calibration/*.toml``) gives the stud pitch and brick/plate
+heights, the baseplate and a list of towers; each tower top carries a BEEtag whose four
+corners and centre are known 3-D points. The object frame has its origin at the
+baseplate's corner, x and y along the stud rows, z up from the baseplate's top surface.
+A tag lies flat on its tower, centred, its front (tag-frame x) along object +x.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from numpy.typing import NDArray
+
+from gaptrack.errors import ConfigError, InputError
+
+OBJECT_DIR = Path(__file__).resolve().parents[3] / "calibration"
+"""The repository's ``calibration/`` folder of object definitions (source checkouts)."""
+
+_CORNERS_TAG = np.array([[-0.5, 0.5, 0.0], [0.5, 0.5, 0.0], [0.5, -0.5, 0.0], [-0.5, -0.5, 0.0]])
+
+
+@dataclass(frozen=True)
+class TagPlacement:
+    """A tag fixed on the object: ID, side (m) and pose (tag to object frame)."""
+
+    tag_id: int
+    size_m: float
+    R: NDArray[np.float64]
+    centre: NDArray[np.float64]
+
+    def corners(self) -> NDArray[np.float64]:
+        """Outer-corner positions in the object frame, shape (4, 3), docs/conventions.md order."""
+        return self.centre + (self.size_m * _CORNERS_TAG) @ self.R.T
+
+
+@dataclass(frozen=True)
+class Tower:
+    """An axis-aligned box of bricks in the object frame: min and max corners (m)."""
+
+    lo: NDArray[np.float64]
+    hi: NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class CalibrationObject:
+    """Known 3-D points, optionally carried by tags (for calibration from images).
+
+    Attributes
+    ----------
+    name : str
+    labels : list of str
+        One label per point: ``"<tag_id>:<corner 0-3 | c>"`` for tag points.
+    points : ndarray, shape (N, 3)
+        Object-frame coordinates (m).
+    tags : tuple of TagPlacement
+    towers : tuple of Tower
+        Boxes to render (Lego grids only); the baseplate is ``towers[0]``.
+    """
+
+    name: str
+    labels: list[str]
+    points: NDArray[np.float64]
+    tags: tuple[TagPlacement, ...] = ()
+    towers: tuple[Tower, ...] = ()
+    albedo: float = 0.5
+
+    def tag_points(self, tag_id: int) -> NDArray[np.float64]:
+        """Corners then centre of one tag, shape (5, 3)."""
+        for tag in self.tags:
+            if tag.tag_id == tag_id:
+                return np.vstack([tag.corners(), tag.centre])
+        raise ConfigError(f"object {self.name!r} has no tag {tag_id}")
+
+
+def _get(table: dict, key: str, path: Path, kind: type | tuple[type, ...], where: str = ""):
+    if key not in table:
+        raise ConfigError(f"missing key {where}{key!r}", path=path)
+    value = table[key]
+    if not isinstance(value, kind) or isinstance(value, bool):
+        raise ConfigError(f"key {where}{key!r} has the wrong type ({type(value).__name__})",
+                          path=path)
+    return value
+
+
+def _pair(table: dict, key: str, path: Path, where: str) -> tuple[float, float]:
+    value = _get(table, key, path, list, where)
+    if len(value) != 2 or not all(isinstance(v, int | float) for v in value):
+        raise ConfigError(f"key {where}{key!r} must be a pair of numbers", path=path)
+    return float(value[0]), float(value[1])
+
+
+def load_object(source: str | Path) -> CalibrationObject:
+    """Load a calibration object: a Lego grid ``.toml``, a point list ``.csv``, or the name
+    of a definition in the repository's ``calibration/`` folder (e.g. ``lego-grid-animal``).
+    """
+    path = Path(source)
+    if not path.exists() and not path.suffix and (OBJECT_DIR / f"{source}.toml").exists():
+        path = OBJECT_DIR / f"{source}.toml"
+    if not path.is_file():
+        raise InputError("no such calibration object", path=path,
+                         hint=f"give a .toml or .csv file, or a name from {OBJECT_DIR}")
+    if path.suffix.lower() == ".csv":
+        return _load_points_csv(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"malformed TOML: {err}", path=path) from err
+    return _lego_grid(data, path)
+
+
+def _lego_grid(data: dict, path: Path) -> CalibrationObject:
+    lego = _get(data, "lego", path, dict)
+    pitch = float(_get(lego, "stud_pitch_mm", path, (int, float), "lego.")) / 1000
+    brick = float(_get(lego, "brick_height_mm", path, (int, float), "lego.")) / 1000
+    plate = float(_get(lego, "plate_height_mm", path, (int, float), "lego.")) / 1000
+    base = _get(data, "baseplate", path, dict)
+    studs = _pair(base, "studs", path, "baseplate.")
+    base_plates = int(_get(base, "plates", path, int, "baseplate."))
+    towers = [Tower(np.array([0.0, 0.0, -base_plates * plate]),
+                    np.array([studs[0] * pitch, studs[1] * pitch, 0.0]))]
+    tags: list[TagPlacement] = []
+    for k, tower in enumerate(_get(data, "tower", path, list)):
+        where = f"tower[{k}]."
+        at = _pair(tower, "at", path, where)
+        foot = _pair(tower, "footprint", path, where)
+        height = (int(_get(tower, "bricks", path, int, where)) * brick
+                  + int(tower.get("plates", 0)) * plate)
+        lo = np.array([at[0] * pitch, at[1] * pitch, 0.0])
+        hi = np.array([(at[0] + foot[0]) * pitch, (at[1] + foot[1]) * pitch, height])
+        if hi[0] > studs[0] * pitch + 1e-12 or hi[1] > studs[1] * pitch + 1e-12 or min(at) < 0:
+            raise ConfigError(f"{where[:-1]} does not fit on the baseplate", path=path)
+        if height > 0:
+            towers.append(Tower(lo, hi))
+        if "tag_id" in tower:
+            size = float(_get(tower, "tag_size_mm", path, (int, float), where)) / 1000
+            if size > min(hi[0] - lo[0], hi[1] - lo[1]) + 1e-12:
+                raise ConfigError(f"{where}tag_size_mm is larger than the tower top", path=path)
+            centre = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, height])
+            tags.append(TagPlacement(int(tower["tag_id"]), size, np.eye(3), centre))
+    ids = [t.tag_id for t in tags]
+    if len(set(ids)) != len(ids):
+        raise ConfigError("a tag ID appears on two towers", path=path)
+    labels, points = [], []
+    for tag in tags:
+        for i, corner in enumerate(tag.corners()):
+            labels.append(f"{tag.tag_id}:{i}")
+            points.append(corner)
+        labels.append(f"{tag.tag_id}:c")
+        points.append(tag.centre)
+    return CalibrationObject(str(data.get("name", path.stem)), labels, np.array(points),
+                             tuple(tags), tuple(towers), float(base.get("albedo", 0.5)))
+
+
+def _load_points_csv(path: Path) -> CalibrationObject:
+    try:
+        df = pd.read_csv(path)
+    except (pd.errors.ParserError, UnicodeDecodeError, pd.errors.EmptyDataError) as err:
+        raise InputError(f"not a readable CSV point list ({err})", path=path) from err
+    missing = [c for c in ("x", "y", "z") if c not in df.columns]
+    if missing:
+        raise InputError(f"point list lacks column(s) {', '.join(missing)}", path=path,
+                         hint="the first line must be the header x,y,z (metres)")
+    xyz = df[["x", "y", "z"]].to_numpy(dtype=float)
+    labels = [str(i) for i in range(len(df))]
+    return CalibrationObject(path.stem, labels, xyz)
