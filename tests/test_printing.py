@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import re
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -41,8 +42,8 @@ def pdf_page_sizes_mm(path: Path) -> list[tuple[float, float]]:
         doc.close()
 
 
-def read_tag(gray: NDArray[np.uint8], tag: TagPlacement, dpi: float, list_name: str) -> int:
-    """Decode one upright tag at its known place: sample cell centres, check rings, decode."""
+def read_cells(gray: NDArray[np.uint8], tag: TagPlacement, dpi: float) -> NDArray[np.uint8]:
+    """The 9x9 cells (1 = white) of a tag at its known place, sampled at cell centres."""
     cell = tag.size_mm / 9 * dpi / 25.4
     u0, v0 = tag.corners_px(dpi)[0]
     r = max(int(cell / 4), 0)
@@ -52,6 +53,12 @@ def read_tag(gray: NDArray[np.uint8], tag: TagPlacement, dpi: float, list_name: 
             u = round(u0 + (j + 0.5) * cell)
             v = round(v0 + (i + 0.5) * cell)
             bits[i, j] = gray[v - r : v + r + 1, u - r : u + r + 1].mean() > 128
+    return bits
+
+
+def read_tag(gray: NDArray[np.uint8], tag: TagPlacement, dpi: float, list_name: str) -> int:
+    """Decode one upright tag: check the black and white rings, decode the data cells."""
+    bits = read_cells(gray, tag, dpi)
     ring = np.ones((9, 9), dtype=bool)
     ring[1:-1, 1:-1] = False
     assert not bits[ring].any(), f"tag {tag.tag_id}: black ring broken"
@@ -180,6 +187,20 @@ def test_multi_page_svg_files_are_numbered(tmp_path):
         text = file.read_text()
         assert all(f'id="tag-{t.tag_id}"' in text for t in layout.on_page(page))
         assert "<image" not in text  # vector only
+
+
+def test_no_seams_between_black_cells(small_png):
+    """Vertically adjacent black cells merge: no light line where their runs meet."""
+    _, layout, gray = small_png
+    dpi = 300
+    for t in layout.tags[:40]:
+        black = read_cells(gray, t, dpi) == 0
+        cell = t.size_mm / 9 * dpi / 25.4
+        u0, v0 = t.corners_px(dpi)[0]
+        for i, j in zip(*np.nonzero(black[:-1] & black[1:]), strict=True):
+            v = v0 + (i + 1) * cell  # shared edge
+            u = round(u0 + (j + 0.5) * cell)
+            assert gray[math.floor(v) : math.ceil(v) + 1, u].max() < 20
 
 
 # --- front arrow ---------------------------------------------------------------------

@@ -9,6 +9,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Callable
 from functools import wraps
+from pathlib import Path
 from typing import Annotated, Any
 
 import typer
@@ -76,3 +77,144 @@ def tags_list(
     from gaptrack.tags import code_list
 
     typer.echo("\n".join(map(str, code_list(list_name))))
+
+
+def _progress_bar(description: str):
+    """A rich progress bar on stderr; returns (context manager, callback(done, total))."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+    bar = Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
+                   TimeRemainingColumn(), console=Console(stderr=True), transient=True)
+    task = bar.add_task(description, total=None)
+
+    def update(done: int, total: int) -> None:
+        bar.update(task, completed=done, total=total)
+
+    return bar, update
+
+
+@tags_app.command("print")
+@reports_errors
+def tags_print(
+    ids: Annotated[str, typer.Argument(help="IDs to print, e.g. '1,5,10-20'.")],
+    size_mm: Annotated[float, typer.Option("--size-mm", help="Side of the black square, mm.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="sheet.pdf, .svg or .png")],
+    list_name: Annotated[str, typer.Option("--list", help="Code list the IDs come from.")] = "master",
+    paper: Annotated[str, typer.Option(help="A4 or Letter.")] = "A4",
+    dpi: Annotated[int, typer.Option(help="Resolution of PNG sheets.")] = 600,
+    force: Annotated[bool, typer.Option("--force", help="Overwrite an existing sheet.")] = False,
+) -> None:
+    """Write a printable sheet of tags at exact physical size (print at 100 %)."""
+    from gaptrack.io.atomic import check_writable
+    from gaptrack.tags.printing import make_sheet, parse_ids
+
+    check_writable(output, force=force)
+    layout = make_sheet(parse_ids(ids), size_mm, output, paper=paper, list_name=list_name,
+                        dpi=dpi)
+    files = ", ".join(str(f) for f in layout.files)
+    typer.echo(f"wrote {len(layout.tags)} tags of {size_mm:g} mm on {layout.n_pages} page(s): "
+               f"{files}")
+
+
+@app.command()
+@reports_errors
+def detect(
+    inputs: Annotated[list[Path], typer.Argument(help="Images or videos (camera = file stem).")],
+    output: Annotated[
+        Path | None, typer.Option("-o", "--output", help="detections.parquet to write.")
+    ] = None,
+    list_name: Annotated[str, typer.Option("--list", help="master, rotation-safe or robust.")] = (
+        "master"),
+    ids: Annotated[
+        Path | None, typer.Option("--ids", help="Text file of the IDs in use (overrides --list).")
+    ] = None,
+    threshold: Annotated[
+        float | None, typer.Option(help="Manual threshold 0..1 (default: automatic).")
+    ] = None,
+    min_side_px: Annotated[float, typer.Option(help="Smallest tag side to find, px.")] = 10.0,
+    jobs: Annotated[int | None, typer.Option(help="Worker processes (default: all cores).")] = (
+        None),
+    as_json: Annotated[bool, typer.Option("--json", help="Print detections as JSON.")] = False,
+    force: Annotated[bool, typer.Option("--force", help="Overwrite the output.")] = False,
+) -> None:
+    """Detect BEEtags in every frame of images and videos."""
+    import json
+
+    from gaptrack.io.atomic import check_writable
+    from gaptrack.io.tables import DETECTIONS, write_table
+    from gaptrack.tags.run import DetectOptions, detect_files, read_id_file
+
+    if output is None and not as_json:
+        raise typer.BadParameter("give -o detections.parquet, --json, or both")
+    if output is not None:
+        check_writable(output, force=force)
+    options = DetectOptions(list_name, read_id_file(ids) if ids else None, threshold,
+                            min_side_px)
+    bar, update = _progress_bar("detecting")
+    with bar:
+        table = detect_files(inputs, options, jobs=jobs, progress=update)
+    if output is not None:
+        write_table(table, output, DETECTIONS, force=force)
+        typer.echo(f"{len(table)} detections in {len(inputs)} file(s) -> {output}", err=as_json)
+    if as_json:
+        records = [
+            {"source": r.source, "camera": r.camera, "frame": int(r.frame),
+             "tag_id": int(r.tag_id),
+             "corners": [[float(getattr(r, f"u{i}")), float(getattr(r, f"v{i}"))]
+                         for i in range(4)],
+             "centre": [float(r.uc), float(r.vc)], "hamming": int(r.hamming),
+             "quality": float(r.quality)}
+            for r in table.itertuples(index=False)
+        ]
+        typer.echo(json.dumps(records))
+
+
+@app.command()
+@reports_errors
+def simulate(
+    output: Annotated[Path, typer.Option("-o", "--output", help="Session folder to write.")],
+    preset: Annotated[str, typer.Option(help="animal or robot.")] = "animal",
+    gap_length_bl: Annotated[
+        list[float] | None,
+        typer.Option(help="Gap length in body lengths; repeat for several trials."),
+    ] = None,
+    cliff: Annotated[bool, typer.Option(help="Add a trial over an infinite gap.")] = False,
+    speed_m_s: Annotated[
+        float | None, typer.Option(help="Running speed (default: the preset's).")
+    ] = None,
+    pitch_deg: Annotated[float, typer.Option(help="Mean body pitch on approach.")] = 10.0,
+    heading_deg: Annotated[float, typer.Option(help="Heading relative to +x.")] = 0.0,
+    frames: Annotated[int, typer.Option(help="Frames per trial video.")] = 250,
+    noise: Annotated[float, typer.Option(help="Sensor noise sigma, grey levels.")] = 2.0,
+    supersample: Annotated[int, typer.Option(help="Antialiasing samples per pixel axis.")] = 3,
+    seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
+    force: Annotated[bool, typer.Option("--force", help="Overwrite an existing session.")] = False,
+) -> None:
+    """Render a synthetic session: calibration images, trial videos, truth and a config."""
+    import numpy as np
+
+    from gaptrack.synth.presets import preset as get_preset
+    from gaptrack.synth.studio import RenderSettings, simulate_session
+    from gaptrack.synth.trial import TrialSpec
+
+    studio = get_preset(preset)
+    b = studio.body.length_m
+    gaps = list(gap_length_bl or ([] if cliff else [0.8])) + ([float("inf")] if cliff else [])
+    speed = studio.speed_m_s if speed_m_s is None else speed_m_s
+    trials = []
+    for k, gap in enumerate(gaps):
+        name = "cliff" if not np.isfinite(gap) else f"gap{gap:g}bl"
+        spec = TrialSpec(gap * b, speed, np.radians(pitch_deg), np.radians(heading_deg),
+                         n_frames=frames, phase=0.9 * k)
+        trials.append((f"{studio.name}-{name}", spec))
+    settings = RenderSettings(supersample=supersample, noise_sigma=noise, seed=seed)
+    bar = _progress_bar("rendering")[0]
+    task = bar.task_ids[0]
+
+    def update(trial: str, done: int, total: int) -> None:
+        bar.update(task, description=f"rendering {trial}", completed=done, total=total)
+
+    with bar:
+        simulate_session(studio, trials, output, settings=settings, force=force, progress=update)
+    typer.echo(f"wrote a {studio.name} session with {len(trials)} trial(s) to {output}")

@@ -71,16 +71,19 @@ class StudioPreset:
         return self.gap_depth_bl * self.body.length_m
 
     def cameras(self) -> list[Camera]:
-        """Two dorsal cameras above the near edge and one lateral camera (track frame)."""
+        """Two dorsal cameras above the near edge and one lateral camera (track frame).
+
+        The image rows run across the track and the columns along it (+x to the right).
+        """
         s, h = self.view_scale_m, self.camera_distance_m
         focal = self.width * h / s
-        target = np.array([0.15 * s, 0.0, 0.0])
+        target = np.array([0.10 * s, 0.0, 0.0])
         dorsal = [
-            Camera.look_at("dorsal1", [-0.10 * s, 0.30 * s, h], target, width=self.width,
-                           height=self.height, focal_px=focal, up=(1.0, 0.0, 0.0),
+            Camera.look_at("dorsal1", [-0.10 * s, 0.45 * s, h], target, width=self.width,
+                           height=self.height, focal_px=focal, up=(0.0, 1.0, 0.0),
                            dist=self.distortion),
-            Camera.look_at("dorsal2", [0.05 * s, -0.35 * s, 0.95 * h], target, width=self.width,
-                           height=self.height, focal_px=focal * 1.02, up=(1.0, 0.0, 0.0),
+            Camera.look_at("dorsal2", [0.05 * s, -0.45 * s, 0.95 * h], target, width=self.width,
+                           height=self.height, focal_px=focal * 1.02, up=(0.0, 1.0, 0.0),
                            dist=np.array(self.distortion) * 0.8),
         ]
         # the lateral camera looks across the track from 30 degrees above the surface,

@@ -19,6 +19,7 @@ with float64 coefficients. The float32 rounding moves edges by ~1e-5 px.
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 
@@ -31,12 +32,13 @@ from gaptrack.geometry.camera import Camera
 from gaptrack.tags.codebook import TAG_CELLS, tag_image
 
 Z_NEAR_M = 1e-6
-"""Samples nearer than this (camera-frame depth, metres) are discarded."""
+"""Quads are clipped at this camera-frame depth (metres) when culling."""
 
 TILE_PX = 16
 """Side of the square pixel tiles used to cull quads and to select re-rendered regions."""
 
 _BAND_SAMPLES = 1 << 21
+_CACHE_BYTES = 64 << 20
 _TILE_SLACK = 1e-6
 
 
@@ -205,15 +207,18 @@ def box_quads(
 
 @dataclass(frozen=True)
 class _Prepared:
-    """A quad in one camera's frame: the plane homography of the ray ``(x, y, 1)``."""
+    """A quad in one camera's frame, as linear forms of the ray ``d = (x, y, 1)``.
 
-    n: tuple[float, float, float]
-    pa: tuple[float, float, float]
-    pb: tuple[float, float, float]
-    cz: float
+    ``q = h[0:3] . d`` is the inverse depth ``1 / z`` of the plane hit; ``h[3:6] . d`` and
+    ``h[6:9] . d`` are ``(2 a - 1) q`` and ``(2 b - 1) q`` for texture coordinates ``(a, b)``,
+    so a hit in front lies on the quad iff both have magnitude ``<= q``. ``outline`` is
+    the convex outline (k, 2) of its part beyond ``Z_NEAR_M`` in normalised coordinates.
+    """
+
+    h: tuple[float, ...]
     texture: NDArray[np.float32]
     shade: float
-    bbox: tuple[float, float, float, float]
+    outline: NDArray[np.float64]
 
 
 def _clip_near(corners: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -230,7 +235,11 @@ def _clip_near(corners: NDArray[np.float64]) -> NDArray[np.float64]:
 
 
 def _prepare(quad: Quad, camera: Camera) -> _Prepared | None:
-    """Camera-frame homography of ``quad``; None if it cannot be seen at all."""
+    """Camera-frame linear forms of ``quad``; None if it cannot be seen at all.
+
+    With ``n = u x v`` the plane is hit at depth ``z = (n . o) / (n . d)`` and
+    ``a = p_a . d / (n . d)``, ``b = p_b . d / (n . d)``.
+    """
     o = camera.R @ quad.origin + camera.t
     u = camera.R @ quad.axis_u
     v = camera.R @ quad.axis_v
@@ -248,16 +257,8 @@ def _prepare(quad: Quad, camera: Camera) -> _Prepared | None:
     gv = np.cross(n, u) / nn
     pa = n_o * gu - (gu @ o) * n
     pb = n_o * gv - (gv @ o) * n
-    scale = 1.0 / np.linalg.norm(n)
-    return _Prepared(
-        tuple((n * scale).tolist()),
-        tuple((pa * scale).tolist()),
-        tuple((pb * scale).tolist()),
-        n_o * scale,
-        quad.texture,
-        quad.shade,
-        (xy[:, 0].min(), xy[:, 0].max(), xy[:, 1].min(), xy[:, 1].max()),
-    )
+    forms = np.concatenate([n, 2.0 * pa - n, 2.0 * pb - n]) / n_o
+    return _Prepared(tuple(forms.tolist()), quad.texture, quad.shade, xy)
 
 
 def _distortion_and_jacobian(
@@ -308,9 +309,10 @@ def undistort_normalized(
         with np.errstate(divide="ignore", invalid="ignore"):
             x = x + (jyy * rx - jxy * ry) / det
             y = y + (jxx * ry - jxy * rx) / det
-    fx, fy, *_, det = _distortion_and_jacobian(x, y, dist)
+    fx, fy, jxx, _, jyy, det = _distortion_and_jacobian(x, y, dist)
     residual = np.maximum(np.abs(xd - fx), np.abs(yd - fy))
-    if not np.all(residual < 1e-10) or not np.all(det > 0.0):
+    # A fold (det <= 0) or a mirrored branch (negative diagonal) is not the lens.
+    if not (np.all(residual < 1e-10) and np.all(det > 0.0) and np.all(np.minimum(jxx, jyy) > 0.0)):
         raise GeometryError(
             "lens distortion is not invertible over the image",
             hint="check the distortion coefficients; the model folds within the field of view",
@@ -370,10 +372,26 @@ class _RayMap:
              for i in range(nty)], axis=0,
         )
 
-    def tiles_hit(self, bbox: tuple[float, float, float, float]) -> NDArray[np.bool_]:
-        """Tiles (nty, ntx) whose rays may fall in a normalised-coordinate bounding box."""
+    def tiles_hit(self, outline: NDArray[np.float64]) -> NDArray[np.bool_]:
+        """Tiles (nty, ntx) whose rays may fall in a convex outline (k, 2), normalised coords.
+
+        Conservative: a tile is dropped only if its ray bounding box lies wholly outside the
+        outline's bounding box or beyond one of its edges.
+        """
         xmin, xmax, ymin, ymax = self.tile_bounds
-        return (xmax >= bbox[0]) & (xmin <= bbox[1]) & (ymax >= bbox[2]) & (ymin <= bbox[3])
+        hit = (xmax >= outline[:, 0].min()) & (xmin <= outline[:, 0].max())
+        hit &= (ymax >= outline[:, 1].min()) & (ymin <= outline[:, 1].max())
+        ahead = np.roll(outline, -1, axis=0)
+        edges = ahead - outline
+        area2 = np.sum(outline[:, 0] * ahead[:, 1] - outline[:, 1] * ahead[:, 0])
+        if abs(area2) < 1e-12:
+            return hit
+        # Outward normals for either orientation of the outline.
+        normals = np.stack([edges[:, 1], -edges[:, 0]], axis=1) * np.sign(area2)
+        for (nx, ny), point in zip(normals, outline, strict=True):
+            nearest = nx * (xmin if nx > 0 else xmax) + ny * (ymin if ny > 0 else ymax)
+            hit &= nearest <= nx * point[0] + ny * point[1]
+        return hit
 
     def sample_positions(self, start: int, stop: int) -> NDArray[np.float64]:
         """Sub-sample coordinates of pixels ``start..stop-1`` along one axis, shape (n*S,)."""
@@ -381,67 +399,89 @@ class _RayMap:
         return (np.arange(start, stop, dtype=float)[:, None] + offsets).ravel()
 
     def rays(
-        self, r0: int, r1: int, c0: int, c1: int
-    ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+        self, r0: int, r1: int, c0: int, c1: int, dtype: type = np.float32
+    ) -> tuple[NDArray, NDArray]:
         """Undistorted normalised (x, y) of the samples of pixel rows r0..r1-1, cols c0..c1-1.
 
-        Returns two float32 arrays of shape ((r1 - r0) S, (c1 - c0) S).
+        Returns two arrays of shape ((r1 - r0) S, (c1 - c0) S). The small distortion
+        correction is interpolated in float32, added to the distorted coordinates in
+        float64 and the sum rounded once to ``dtype``.
         """
+        S = self.S
         su = self.sample_positions(c0, c1)
-        sv = self.sample_positions(r0, r1)
         i0 = np.floor(su).astype(np.intp) + 1
         fu = (su + 1.0 - i0).astype(np.float32)
-        j0 = np.floor(sv).astype(np.intp) + 1 - r0
-        fv = (sv + 1.0 - (j0 + r0)).astype(np.float32)[:, None]
+        # Row sub-sample k of every pixel row interpolates map rows (start_k + r, start_k + r + 1).
+        offsets = self.sample_positions(0, 1)
+        starts = np.floor(offsets).astype(np.intp) + 1
+        fv = (offsets + 1.0 - starts).astype(np.float32)
+        sv = self.sample_positions(r0, r1)
+        yd = (sv - self._cy) / self._fy
+        xd_u = (su - self._cx) / self._fx
+        xd_v = -self._skew / self._fx * yd
+        h = r1 - r0
         out = []
-        for grid in (self._du, self._dv):
+        for grid, base_u, base_v in ((self._du, xd_u, xd_v), (self._dv, 0.0, yd)):
             block = grid[r0: r1 + 2]
             along_u = block[:, i0] * (1.0 - fu) + block[:, i0 + 1] * fu
-            out.append(along_u[j0] * (1.0 - fv) + along_u[j0 + 1] * fv)
-        xd, yd = self._distorted(su[None, :], sv[:, None])
-        out[0] += xd.astype(np.float32)
-        out[1] += yd.astype(np.float32)
+            fine = np.empty((h, S, along_u.shape[1]), np.float32)
+            for k in range(S):
+                lo = along_u[starts[k]: starts[k] + h]
+                hi = along_u[starts[k] + 1: starts[k] + 1 + h]
+                np.multiply(lo, 1.0 - fv[k], out=fine[:, k])
+                fine[:, k] += hi * fv[k]
+            total = np.add(fine.reshape(h * S, -1), base_u, dtype=float)
+            total += np.reshape(base_v, (-1, 1))
+            out.append(total.astype(dtype))
         return out[0], out[1]
+
+
+class _Scratch:
+    """Reusable work arrays for compositing into a band of samples."""
+
+    def __init__(self, shape: tuple[int, int]):
+        self.f = [np.empty(shape, np.float32) for _ in range(5)]
+        self.b = [np.empty(shape, np.bool_) for _ in range(2)]
 
 
 def _composite(
     quad: _Prepared,
+    sl: tuple[slice, slice],
     x: NDArray[np.float32],
     y: NDArray[np.float32],
-    depth: NDArray[np.float32],
+    inv_depth: NDArray[np.float32],
     colour: NDArray[np.float32],
+    scratch: _Scratch,
 ) -> None:
-    """Z-buffer one quad into ``depth``/``colour`` (in place), samples with rays ``x``, ``y``."""
-    n, pa, pb = quad.n, quad.pa, quad.pb
-    inv = x * n[0]
-    inv += y * n[1]
-    inv += n[2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        np.divide(1.0, inv, out=inv)
-        a = x * pa[0]
-        a += y * pa[1]
-        a += pa[2]
-        a *= inv
-        mask = a >= 0.0
-        mask &= a < 1.0
-        b = x * pb[0]
-        b += y * pb[1]
-        b += pb[2]
-        b *= inv
-        mask &= b >= 0.0
-        mask &= b < 1.0
-        inv *= quad.cz
-        mask &= inv > Z_NEAR_M
-        mask &= inv < depth
-    np.copyto(depth, inv, where=mask)
+    """Z-buffer ``quad`` into ``inv_depth`` and ``colour`` (in place) over samples ``sl``.
+
+    ``inv_depth`` holds ``1 / z`` of the nearest hit so far (0: none), so nearer is larger
+    and hits behind the camera (``q <= 0``) never win.
+    """
+    x, y, inv_depth, colour = x[sl], y[sl], inv_depth[sl], colour[sl]
+    q, ta, tb, t1, t2 = (f[sl] for f in scratch.f)
+    inside, nearer = (b[sl] for b in scratch.b)
+    h = quad.h
+    for out, (cx, cy, c1) in zip((q, ta, tb), (h[0:3], h[3:6], h[6:9]), strict=True):
+        np.multiply(x, cx, out=out)
+        np.multiply(y, cy, out=t1)
+        out += t1
+        out += c1
+    np.abs(ta, out=t1)
+    np.abs(tb, out=t2)
+    np.maximum(t1, t2, out=t1)
+    np.less_equal(t1, q, out=inside)
+    inside &= np.greater(q, inv_depth, out=nearer)
+    np.copyto(inv_depth, q, where=inside)
     tex = quad.texture
     if tex.size == 1:
-        np.copyto(colour, np.float32(tex[0, 0] * quad.shade), where=mask)
+        np.copyto(colour, np.float32(tex[0, 0] * quad.shade), where=inside)
         return
-    h, w = tex.shape
-    rows = np.minimum((b[mask] * h).astype(np.intp), h - 1)
-    cols = np.minimum((a[mask] * w).astype(np.intp), w - 1)
-    colour[mask] = tex[rows, cols] * np.float32(quad.shade)
+    rows, cols = tex.shape
+    q_in = q[inside]
+    i = ((tb[inside] / q_in + 1.0) * (rows / 2.0)).astype(np.intp)
+    j = ((ta[inside] / q_in + 1.0) * (cols / 2.0)).astype(np.intp)
+    colour[inside] = tex[np.minimum(i, rows - 1), np.minimum(j, cols - 1)] * np.float32(quad.shade)
 
 
 class Renderer:
@@ -476,12 +516,14 @@ class Renderer:
         self.static_quads = tuple(static_quads)
         self._rays = _RayMap(camera, self.supersample)
         self._static = [
-            (p, self._rays.tiles_hit(p.bbox))
+            (p, self._rays.tiles_hit(p.outline))
             for p in (_prepare(q, camera) for q in self.static_quads)
             if p is not None
         ]
+        self._cache: OrderedDict[tuple[int, int], tuple[NDArray, NDArray]] = OrderedDict()
+        self._cache_tiles = max(1, _CACHE_BYTES // (8 * (TILE_PX * self.supersample) ** 2))
         nty, ntx = self._rays.n_tiles
-        self._static_image = self._render_tiles(0, nty, 0, ntx, [])
+        self._static_image = self._render_tiles(0, nty, 0, ntx, [], cache=False)
         self._static_image.setflags(write=False)
 
     @property
@@ -503,7 +545,7 @@ class Renderer:
             if not all(isinstance(q, Quad) for q in quads):
                 raise InputError("dynamic quads must all be Quad instances")
             visible = [p for p in (_prepare(q, self.camera) for q in quads) if p is not None]
-            prepared.append([(p, self._rays.tiles_hit(p.bbox)) for p in visible])
+            prepared.append([(p, self._rays.tiles_hit(p.outline)) for p in visible])
         image = self._static_image.copy()
         hit = [tiles for sample in prepared for _, tiles in sample]
         if not hit:
@@ -522,8 +564,13 @@ class Renderer:
         tx0: int,
         tx1: int,
         dynamic: list[list[tuple[_Prepared, NDArray[np.bool_]]]],
+        *,
+        cache: bool = True,
     ) -> NDArray[np.float32]:
-        """Radiance of tiles rows ty0..ty1-1, cols tx0..tx1-1, in bands bounded in memory."""
+        """Radiance of tile rows ty0..ty1-1, cols tx0..tx1-1, in bands bounded in memory.
+
+        The static layer's samples come from (and go to) the tile cache if ``cache``.
+        """
         S = self.supersample
         c0, c1 = tx0 * TILE_PX, min(tx1 * TILE_PX, self.camera.width)
         band = max(1, _BAND_SAMPLES // ((c1 - c0) * S * S * TILE_PX))
@@ -532,47 +579,88 @@ class Renderer:
             by1 = min(by0 + band, ty1)
             r0, r1 = by0 * TILE_PX, min(by1 * TILE_PX, self.camera.height)
             x, y = self._rays.rays(r0, r1, c0, c1)
-            tiles = (slice(by0, by1), slice(tx0, tx1))
-            depth = np.full(x.shape, np.inf, np.float32)
-            colour = np.full(x.shape, self.background, np.float32)
-            for quad, hit in self._static:
-                self._composite_hit(quad, hit[tiles], (r0, c0), x, y, depth, colour)
+            scratch = _Scratch(x.shape)
+            inv_depth, colour = self._static_samples(by0, by1, tx0, tx1, x, y, scratch, cache)
             if dynamic:
+                tiles = (slice(by0, by1), slice(tx0, tx1))
                 total = np.zeros_like(colour)
                 for sample in dynamic:
                     active = [(q, hit[tiles]) for q, hit in sample if hit[tiles].any()]
                     if not active:
                         total += colour
                         continue
-                    d, c = depth.copy(), colour.copy()
+                    d, c = inv_depth.copy(), colour.copy()
                     for quad, hit in active:
-                        self._composite_hit(quad, hit, (r0, c0), x, y, d, c)
+                        self._composite_hit(quad, hit, (0, 0), x, y, d, c, scratch)
                     total += c
                 colour = total / np.float32(len(dynamic))
             h, w = r1 - r0, c1 - c0
             out.append(colour.reshape(h, S, w, S).mean(axis=(1, 3), dtype=np.float32))
         return np.concatenate(out, axis=0)
 
+    def _static_samples(
+        self,
+        ty0: int,
+        ty1: int,
+        tx0: int,
+        tx1: int,
+        x: NDArray[np.float32],
+        y: NDArray[np.float32],
+        scratch: _Scratch,
+        cache: bool,
+    ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+        """Per-sample inverse depth and colour of the static scene over a band of tiles."""
+        step = TILE_PX * self.supersample
+        inv_depth = np.zeros(x.shape, np.float32)
+        colour = np.full(x.shape, self.background, np.float32)
+        keys = [(i, j) for i in range(ty0, ty1) for j in range(tx0, tx1)]
+        missing = [key for key in keys if key not in self._cache] if cache else keys
+        if missing:
+            rows = [i for i, _ in missing]
+            cols = [j for _, j in missing]
+            m0, m1, n0, n1 = min(rows), max(rows) + 1, min(cols), max(cols) + 1
+            offset = (m0 - ty0, n0 - tx0)
+            for quad, hit in self._static:
+                sub = hit[m0:m1, n0:n1]
+                self._composite_hit(quad, sub, offset, x, y, inv_depth, colour, scratch)
+        else:
+            m0 = m1 = n0 = n1 = 0
+        if not cache:
+            return inv_depth, colour
+        for i, j in keys:
+            sl = (slice((i - ty0) * step, (i - ty0 + 1) * step),
+                  slice((j - tx0) * step, (j - tx0 + 1) * step))
+            if m0 <= i < m1 and n0 <= j < n1:
+                self._cache[i, j] = (inv_depth[sl].copy(), colour[sl].copy())
+            else:
+                inv_depth[sl], colour[sl] = self._cache[i, j]
+                self._cache.move_to_end((i, j))
+        while len(self._cache) > self._cache_tiles:
+            self._cache.popitem(last=False)
+        return inv_depth, colour
+
     def _composite_hit(
         self,
         quad: _Prepared,
         hit: NDArray[np.bool_],
-        corner: tuple[int, int],
+        offset: tuple[int, int],
         x: NDArray[np.float32],
         y: NDArray[np.float32],
-        depth: NDArray[np.float32],
+        inv_depth: NDArray[np.float32],
         colour: NDArray[np.float32],
+        scratch: _Scratch,
     ) -> None:
-        """Composite ``quad`` over the bounding rectangle of its ``hit`` tiles in a band."""
-        rows = np.flatnonzero(hit.any(axis=1))
-        if len(rows) == 0:
-            return
-        cols = np.flatnonzero(hit.any(axis=0))
+        """Composite ``quad`` over the span of its ``hit`` tiles in each tile row.
+
+        ``hit`` covers tiles from ``offset`` (tile rows, cols) within the sample arrays.
+        """
         step = TILE_PX * self.supersample
-        r0, r1 = rows[0] * step, (rows[-1] + 1) * step
-        c0, c1 = cols[0] * step, (cols[-1] + 1) * step
-        sl = (slice(r0, r1), slice(c0, c1))
-        _composite(quad, x[sl], y[sl], depth[sl], colour[sl])
+        for row in np.flatnonzero(hit.any(axis=1)):
+            cols = np.flatnonzero(hit[row])
+            r0 = (offset[0] + row) * step
+            c0, c1 = (offset[1] + cols[0]) * step, (offset[1] + cols[-1] + 1) * step
+            sl = (slice(r0, r0 + step), slice(c0, c1))
+            _composite(quad, sl, x, y, inv_depth, colour, scratch)
 
     def occluded(
         self,

@@ -75,7 +75,7 @@ def track_quads(preset: StudioPreset, gap_length_m: float, *, seed: int = 0) -> 
         quads.append(_top(x0, x1, -half_w, half_w, 0.0, _paper(albedo, 256, rng)))
     reach = 3 * preset.track_length_m
     quads.append(_top(x_near - reach, far_end + reach, -reach, reach, -depth,
-                      _paper(_TABLE_ALBEDO, 64, rng, contrast=0.15)))
+                      _paper(_TABLE_ALBEDO, 256, rng, contrast=0.06)))
     quads.append(_backdrop(reach, depth))
     return quads
 

@@ -209,7 +209,7 @@ def grid_placement(obj: CalibrationObject, preset: StudioPreset) -> Placement:
     """Where the studio puts a calibration grid: centred under the cameras' aim point."""
     lo, hi = obj.towers[0].lo, obj.towers[0].hi
     centre = (lo + hi) / 2
-    aim = np.array([0.15 * preset.view_scale_m, 0.0, 0.0])
+    aim = np.array([0.10 * preset.view_scale_m, 0.0, 0.0])
     return Placement(np.eye(3), aim - np.array([centre[0], centre[1], 0.0]))
 
 

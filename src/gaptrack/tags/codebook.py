@@ -213,6 +213,7 @@ class Codebook:
         self.name = name
         self.ids = ids
         self._rotated = to_int(rotations(printed_code(ids)))  # (N, 4)
+        self._table: dict[int, tuple[int, int]] | None = None
         self.id_distance, self.self_distance = self._distances()
         self.max_correctable = max(
             min((self.id_distance - 1) // 2, self.self_distance // 2), 0
@@ -252,25 +253,50 @@ class Codebook:
         return self.decode_many(np.asarray(bits)[None], max_errors)[0]
 
     def decode_many(self, bits: ArrayLike, max_errors: int | None = None) -> list[Decoded]:
-        """Vectorised :meth:`decode` over bit matrices of shape (N, 5, 5)."""
+        """Vectorised :meth:`decode` over bit matrices of shape (N, 5, 5).
+
+        Looks up every bit pattern within the correction limit of each read code in a
+        hash table of all rotated codes; for a rejected read ``hamming`` is
+        ``limit + 1`` (more errors than may be corrected).
+        """
         bits = np.asarray(bits, dtype=np.uint8)
         if bits.ndim != 3 or bits.shape[1:] != (5, 5):
             raise ConfigError(f"expected bit matrices of shape (N, 5, 5), got {bits.shape}")
         limit = self.max_correctable
         if max_errors is not None:
-            limit = min(max_errors, limit)
-        observed = to_int(bits)
-        flat = self._rotated.ravel()
+            limit = max(min(max_errors, limit), 0)
+        table = self._lookup()
         out = []
-        for code in observed:
-            dist = _popcount(flat ^ code)
-            best = int(dist.argmin())
-            h = int(dist[best])
-            if h > limit or np.count_nonzero(dist == h) > 1:
-                out.append(Decoded(-1, -1, h))
+        for code in to_int(bits).tolist():
+            found = None
+            for h in range(limit + 1):
+                hits = {table[c] for c in _flips(code, h) if c in table}
+                if hits:
+                    found = (hits, h)
+                    break
+            if found is None or len(found[0]) > 1:
+                out.append(Decoded(-1, -1, limit + 1 if found is None else found[1]))
             else:
-                out.append(Decoded(int(self.ids[best // 4]), best % 4, h))
+                index, rotation = next(iter(found[0]))
+                out.append(Decoded(int(self.ids[index]), rotation, found[1]))
         return out
+
+    def _lookup(self) -> dict[int, tuple[int, int]]:
+        if self._table is None:
+            self._table = {int(c): (i, k) for (i, k), c in np.ndenumerate(self._rotated)}
+        return self._table
+
+
+@cache
+def _flip_masks(h: int) -> tuple[int, ...]:
+    """All 25-bit masks with exactly ``h`` bits set."""
+    from itertools import combinations
+
+    return tuple(sum(1 << b for b in combo) for combo in combinations(range(25), h))
+
+
+def _flips(code: int, h: int):
+    return (code ^ m for m in _flip_masks(h))
 
 
 @cache

@@ -19,15 +19,18 @@ Algorithm
    runs at full resolution. Outer boundaries of dark components (``RETR_CCOMP``, so tags on
    a dark insect, inside a hole of another component, are found) are approximated by
    polygons; convex quadrilaterals of plausible size and shape are candidates.
-3. **Sub-pixel corners.** Each side of the candidate is refined on the full-resolution
-   image: intensity profiles are sampled (bilinear, ``cv2.remap``, all candidates at once)
-   along the outward normal at many points of the side, away from the corners; the edge
-   position on each profile is the centroid of the positive (dark-to-bright outward)
-   derivative, which ignores the opposite-sign edges of the white ring inside and of a
-   dark background outside; a weighted total-least-squares line, with outliers rejected,
-   is fitted to each side and neighbouring lines are intersected. This is repeated with a
-   narrower window. Using whole edges rather than the corner neighbourhood keeps the
-   corners accurate under blur, where ``cv2.cornerSubPix`` is pulled toward the tag.
+3. **Sub-pixel corners.** A first pass finds the outer edge along image normals of the
+   candidate's sides (centroid of the positive, dark-to-bright outward, derivative).
+   Then, through the current homography and in tag coordinates, intensity profiles are
+   sampled (bilinear, one ``cv2.remap`` for all candidates) across both edges of the
+   black ring at 16 points of each side, away from the corners. Blur erodes each edge's
+   derivative lobe on the ring side and pushes the two edge estimates apart by the same
+   amount, so their midpoint, the ring centre line, is unbiased; the outer edge is put
+   half a cell outside it. A weighted total-least-squares line with outlier rejection is
+   fitted per side and neighbouring lines are intersected; three such passes follow,
+   and quads that do not converge (locked onto other structure) are dropped. Using whole
+   edges rather than the corner neighbourhood keeps corners accurate under blur, where
+   ``cv2.cornerSubPix`` is pulled toward the tag.
 4. **Verification and bits.** A homography maps the refined corners to the 9x9 cell grid;
    3x3 points in the central half of each cell are sampled bilinearly and averaged. The
    tag's own threshold is the midpoint of the mean black-ring and mean white-ring cell
@@ -63,8 +66,8 @@ __all__ = ["Detection", "detect", "to_grey"]
 _BLOCK = 13  # adaptive-threshold neighbourhood at the search scale, px
 _MIN_C = 6.0  # smallest adaptive-threshold offset, grey levels
 _SUB = np.array([-0.25, 0.0, 0.25])  # sample offsets inside a cell, cells
-_EDGE_T = np.linspace(0.12, 0.88, 24)  # sample positions along a side (fraction)
-_PROFILE_N = 25  # samples along each edge-normal profile
+_EDGE_T = np.linspace(0.12, 0.88, 16)  # sample positions along a side (fraction)
+_PROFILE_N = 17  # samples along each edge-normal profile
 
 
 @dataclass(frozen=True)
@@ -137,7 +140,7 @@ def to_grey(image: NDArray) -> NDArray[np.uint8]:
         )
     if image.ndim == 3 and image.shape[2] == 1:
         image = image[:, :, 0]
-    if image.ndim == 3 and image.shape[2] not in (3, 4) or image.ndim not in (2, 3):
+    if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (3, 4)):
         raise InputError(
             f"unsupported image shape {image.shape}",
             hint="pass a (H, W) grey or (H, W, 3) BGR image",
@@ -201,7 +204,8 @@ def _candidates(
     keep = (sides.min(1) >= 0.8 * min_side) & (sides.min(1) >= 0.25 * sides.max(1))
     q = q[keep]
     # clockwise on screen (v down) means a positive shoelace sum
-    area = np.sum(q[:, :, 0] * np.roll(q[:, :, 1], -1, 1) - np.roll(q[:, :, 0], -1, 1) * q[:, :, 1], 1)
+    nxt = np.roll(q, -1, axis=1)
+    area = np.sum(q[:, :, 0] * nxt[:, :, 1] - nxt[:, :, 0] * q[:, :, 1], axis=1)
     q[area < 0] = q[area < 0, ::-1]
     # contour points are centres of the outermost dark pixels; the edge lies ~half a
     # pixel further out, then map pixel centres of the search scale to full resolution
@@ -231,32 +235,27 @@ def _sample(grey: NDArray[np.uint8], pts: NDArray[np.float64]) -> NDArray[np.flo
 
 
 def _refine(
-    grey: NDArray[np.uint8], quads: NDArray[np.float64], iterations: int = 3
+    grey: NDArray[np.uint8], quads: NDArray[np.float64], iterations: int = 4
 ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
-    """Fit lines to the four edges of quads (N, 4, 2); refined quads and a validity mask."""
+    """Sub-pixel outer corners of quads (N, 4, 2); refined quads and a validity mask.
+
+    Iteration 0 locates the outer edge alone, in a window of +-1 cell around the contour
+    polygon. Later iterations sample through the current homography, in tag coordinates,
+    and locate both edges of the black ring (outer: dark to bright outward; inner: bright
+    to dark). Blur erodes each edge's derivative lobe on the ring side, pushing the two
+    estimates apart by the same amount, so their midpoint, the ring centre line, is
+    unbiased; the outer edge is placed half a cell outside it.
+    """
     q = quads.copy()
     ok = np.ones(len(q), dtype=bool)
-    u = np.linspace(0.0, 1.0, _PROFILE_N)
+    u = np.linspace(-1.0, 1.0, _PROFILE_N)
+    move = np.zeros(len(q))
     for it in range(iterations):
-        a, b = q, np.roll(q, -1, axis=1)  # side k runs from corner k to corner k+1
-        length = np.linalg.norm(b - a, axis=2, keepdims=True)  # (N, 4, 1)
-        d = (b - a) / np.maximum(length, 1e-9)
-        n = np.stack([d[..., 1], -d[..., 0]], axis=-1)  # outward for clockwise quads
-        cell = length / TAG_CELLS
         if it == 0:
-            lo, hi = -1.0 * cell, 1.0 * cell
+            p, w = _outer_edge_points(grey, q, u)
         else:
-            lo, hi = -np.minimum(0.5 * cell, 3.0), np.minimum(0.8 * cell, 3.0)
-        offs = lo + (hi - lo) * u  # (N, 4, M)
-        base = a[:, :, None, :] + _EDGE_T[None, None, :, None] * (b - a)[:, :, None, :]
-        pts = base[:, :, :, None, :] + offs[:, :, None, :, None] * n[:, :, None, None, :]
-        prof = _sample(grey, pts)  # (N, 4, K, M)
-        grad = np.clip(np.diff(prof, axis=-1), 0.0, None)
-        mid = 0.5 * (offs[..., 1:] + offs[..., :-1])  # (N, 4, M-1)
-        wsum = grad.sum(-1)  # (N, 4, K)
-        edge = (grad * mid[:, :, None, :]).sum(-1) / np.maximum(wsum, 1e-6)
-        p = base + edge[..., None] * n[:, :, None, :]
-        w = wsum * (wsum > 0.3 * np.median(wsum, axis=2, keepdims=True))
+            p, w = _ring_edge_points(grey, q, u)
+        w = w * (w > 0.3 * np.median(w, axis=2, keepdims=True))
         normal, dist = _fit_lines(p, w)
         # drop outliers (occlusion, clutter) and refit
         resid = np.abs((p * normal[:, :, None, :]).sum(-1) - dist[..., None])
@@ -264,12 +263,86 @@ def _refine(
         w = w * (resid <= np.maximum(3.0 * 1.4826 * mad, 0.3))
         normal, dist = _fit_lines(p, w)
         new = _intersect(normal, dist)
+        cell = _side_lengths(q).min(1) / TAG_CELLS
         good = np.isfinite(new).all((1, 2)) & (w > 0).sum(2).min(1).astype(bool)
-        move = np.linalg.norm(new - q, axis=2).max(1)
-        good &= move < 1.5 * cell[:, :, 0].min(1) + 1.0
+        move = np.where(good, np.linalg.norm(new - q, axis=2).max(1), np.inf)
+        good &= move < 1.5 * cell + 1.0
         ok &= good
         q = np.where(good[:, None, None], new, q)
+    # a true tag converges; a quad locked onto other structure keeps drifting
+    ok &= move < np.maximum(0.15, 0.02 * _side_lengths(q).min(1) / TAG_CELLS)
     return q, ok
+
+
+def _side_lengths(quads: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Side lengths (N, 4) of quads (N, 4, 2); side k joins corners k and k+1."""
+    return np.linalg.norm(np.roll(quads, -1, axis=1) - quads, axis=2)
+
+
+def _outer_edge_points(
+    grey: NDArray[np.uint8], q: NDArray[np.float64], u: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Outer-edge points (N, 4, K, 2) and weights (N, 4, K), searched along image normals."""
+    a, b = q, np.roll(q, -1, axis=1)
+    length = np.linalg.norm(b - a, axis=2, keepdims=True)  # (N, 4, 1)
+    d = (b - a) / np.maximum(length, 1e-9)
+    n = np.stack([d[..., 1], -d[..., 0]], axis=-1)  # outward for clockwise quads
+    offs = (length / TAG_CELLS) * u  # (N, 4, M)
+    base = a[:, :, None, :] + _EDGE_T[None, None, :, None] * (b - a)[:, :, None, :]
+    pts = base[:, :, :, None, :] + offs[:, :, None, :, None] * n[:, :, None, None, :]
+    rise = np.clip(np.diff(_sample(grey, pts), axis=-1), 0.0, None)  # (N, 4, K, M-1)
+    mid = 0.5 * (offs[..., 1:] + offs[..., :-1])[:, :, None, :]
+    edge = (rise * mid).sum(-1) / np.maximum(rise.sum(-1), 1e-6)
+    return base + edge[..., None] * n[:, :, None, :], rise.max(-1)
+
+
+# side k of the cell square [0, 9]^2: start, direction along the side, outward normal
+_SIDE_START = np.array([[0.0, 0.0], [9.0, 0.0], [9.0, 9.0], [0.0, 9.0]])
+_SIDE_DIR = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+_SIDE_OUT = np.array([[0.0, -1.0], [1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
+
+
+def _ring_edge_points(
+    grey: NDArray[np.uint8], q: NDArray[np.float64], u: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Outer-edge points (N, 4, K, 2) and weights (N, 4, K) from the black-ring centre line."""
+    hom = _homographies(q)
+    cell_px = _side_lengths(q).mean(1) / TAG_CELLS  # (N,)
+    half = np.minimum(0.5, 3.0 / cell_px)[:, None]  # window half-width, cells
+    # outward offsets (cells) of samples around the outer (0) and inner (-1) ring edges
+    offs = np.stack([half * u, -1.0 + half * u], axis=1)  # (N, E=2, M)
+    t = TAG_CELLS * _EDGE_T
+    along = _SIDE_START[:, None, :] + t[None, :, None] * _SIDE_DIR[:, None, :]  # (4, K, 2)
+    cells = (
+        along[None, :, :, None, None, :]
+        + offs[:, None, None, :, :, None] * _SIDE_OUT[None, :, None, None, None, :]
+    )  # (N, 4, K, E, M, 2)
+    prof = _sample(grey, _apply(hom, cells))  # (N, 4, K, E, M)
+    grad = np.diff(prof, axis=-1)
+    mid = 0.5 * (offs[..., 1:] + offs[..., :-1])[:, None, None]  # (N, 1, 1, E, M-1)
+    rise = np.clip(grad[..., 0, :], 0.0, None)
+    fall = np.clip(-grad[..., 1, :], 0.0, None)
+    e_out = (rise * mid[..., 0, :]).sum(-1) / np.maximum(rise.sum(-1), 1e-6)
+    e_in = (fall * mid[..., 1, :]).sum(-1) / np.maximum(fall.sum(-1), 1e-6)
+    shift = 0.5 * (e_out + e_in) + 0.5  # outer edge offset from the current side, cells
+    edge = along[None] + shift[..., None] * _SIDE_OUT[None, :, None, :]  # (N, 4, K, 2)
+    return _apply(hom, edge), np.minimum(rise.max(-1), fall.max(-1))
+
+
+def _apply(hom: NDArray[np.float64], pts: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Apply homographies (N, 3, 3) to points (N, ..., 2) in cell coordinates."""
+    flat = pts.reshape(pts.shape[0], -1, 2)
+    x, y = flat[..., 0], flat[..., 1]
+    h = hom[:, :, :, None]  # (N, 3, 3, 1)
+    den = h[:, 2, 0] * x + h[:, 2, 1] * y + h[:, 2, 2]
+    out = np.stack(
+        [
+            (h[:, 0, 0] * x + h[:, 0, 1] * y + h[:, 0, 2]) / den,
+            (h[:, 1, 0] * x + h[:, 1, 1] * y + h[:, 1, 2]) / den,
+        ],
+        axis=-1,
+    )
+    return out.reshape(pts.shape)
 
 
 def _fit_lines(
@@ -314,11 +387,17 @@ def _cell_means(grey: NDArray[np.uint8], quads: NDArray[np.float64]) -> NDArray[
     """Mean of 3x3 samples in the central half of each cell, shape (N, 9, 9)."""
     g = (np.arange(TAG_CELLS)[:, None] + 0.5 + _SUB[None, :]).ravel()  # (27,)
     gx, gy = np.meshgrid(g, g)
-    src = np.stack([gx, gy, np.ones_like(gx)], axis=-1)  # (27, 27, 3)
-    dst = np.einsum("nij,yxj->nyxi", _homographies(quads), src)
-    pts = dst[..., :2] / dst[..., 2:3]
-    vals = _sample(grey, pts).astype(np.float64)  # (N, 27, 27)
+    src = np.broadcast_to(np.stack([gx, gy], axis=-1), (len(quads), *gx.shape, 2))
+    vals = _sample(grey, _apply(_homographies(quads), src)).astype(np.float64)  # (N, 27, 27)
     return vals.reshape(-1, TAG_CELLS, 3, TAG_CELLS, 3).mean(axis=(2, 4))
+
+
+def _plausible(grey: NDArray[np.uint8], quads: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """Cheap ring test on unrefined quads (N, 4, 2): most ring cells on the right side."""
+    cells = _cell_means(grey, quads)
+    black, white = cells[:, _RING_BLACK], cells[:, _RING_WHITE]
+    thr = 0.5 * (black.mean(1) + white.mean(1))[:, None]
+    return ((black < thr).mean(1) >= 0.75) & ((white > thr).mean(1) >= 0.75)
 
 
 def detect(
@@ -369,7 +448,8 @@ def detect(
     quads = _candidates(grey, threshold, float(min_side_px), max(_MIN_C, 3.5 * sigma))
     if len(quads) == 0:
         return []
-    if refine:
+    quads = quads[_plausible(grey, quads)]
+    if refine and len(quads):
         quads, ok = _refine(grey, quads)
         quads = quads[ok]
     sides = np.linalg.norm(quads - np.roll(quads, -1, axis=1), axis=2)

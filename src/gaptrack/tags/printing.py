@@ -202,7 +202,9 @@ def make_sheet(
     label_pt : float
         Font size of the ID labels.
     dpi : int
-        Resolution of PNG output; ignored for PDF and SVG.
+        Resolution of PNG output; ignored for PDF and SVG. The PNG's pixel count is
+        truncated to whole pixels (up to 1 px short at the right and bottom edge); the
+        scale stays exactly ``dpi`` pixels per inch and is stored in the file.
 
     Returns
     -------
@@ -227,11 +229,12 @@ def make_sheet(
         raise ConfigError("the output directory does not exist", path=path)
     page_w, page_h = _paper_size(paper)
     tag_ids = _checked_ids(ids, list_name)
-    for name, value in (("margin_mm", margin_mm), ("gap_mm", gap_mm), ("label_pt", label_pt)):
-        _check_number(name, value, minimum=0.0)
+    _check_number("margin_mm", margin_mm, minimum=0.0)
+    _check_number("gap_mm", gap_mm, minimum=0.0)
+    _check_number("label_pt", label_pt, minimum=1.0)
     if cut_margin_mm is not None:
         _check_number("cut_margin_mm", cut_margin_mm, minimum=0.0)
-    if suffix == ".png" and not (isinstance(dpi, int) and dpi > 0):
+    if suffix == ".png" and not (isinstance(dpi, int | np.integer) and dpi > 0):
         raise ConfigError(f"dpi must be a positive integer, got {dpi!r}")
     _check_number("size_mm", size_mm, minimum=MIN_SIZE_MM)
     size_mm = float(size_mm)
@@ -443,7 +446,7 @@ def _tag_path(tag_id: int, x: float, y: float, size: float) -> MplPath:
     runs leave no antialiasing seam (separate rectangles would).
     """
     cells = tag_image(tag_id)
-    xs = x + np.arange(TAG_CELLS + 1) * (size / TAG_CELLS * 1.002)
+    xs = x + np.arange(TAG_CELLS + 1) * (size / TAG_CELLS)
     ys = y + np.arange(TAG_CELLS + 1) * (size / TAG_CELLS)
     verts: list[tuple[float, float]] = []
     for r, row in enumerate(cells):

@@ -1,0 +1,1 @@
+"""Synthetic studio: scenes, rendering and trials with exact ground truth."""

@@ -1,0 +1,168 @@
+"""Detection over image and video files, in parallel across files.
+
+The library call :func:`gaptrack.tags.detect.detect` stays single-threaded; this module
+spreads whole files over worker processes and gathers one ``detections`` table. The hot
+loop keeps plain arrays; the table is built once at the end.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from gaptrack.errors import ConfigError, InputError
+from gaptrack.io.media import iter_frames, probe
+from gaptrack.io.tables import DETECTIONS
+from gaptrack.tags.codebook import Codebook
+from gaptrack.tags.detect import detect
+
+Progress = Callable[[int, int], None]
+"""``progress(frames_done, frames_total)`` across all inputs."""
+
+_REPORT_EVERY = 10
+
+
+@dataclass(frozen=True)
+class DetectOptions:
+    """Detector settings shared by every frame of a run (see :func:`detect`)."""
+
+    list_name: str = "master"
+    ids: tuple[int, ...] | None = None
+    threshold: float | None = None
+    min_side_px: float = 10.0
+
+    def codebook(self) -> Codebook:
+        if self.ids is not None:
+            return Codebook(self.ids, name="--ids")
+        return Codebook.named(self.list_name)
+
+
+def read_id_file(path: str | Path) -> tuple[int, ...]:
+    """IDs in use from a text file: integers separated by whitespace or commas, ``#`` comments."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as err:
+        raise InputError(f"cannot read ID list: {err.strerror}", path=path) from err
+    ids = []
+    for lineno, line in enumerate(text.splitlines(), 1):
+        for token in line.split("#", 1)[0].replace(",", " ").split():
+            if not token.isdigit():
+                raise ConfigError(f"line {lineno}: {token!r} is not a tag ID", path=path)
+            ids.append(int(token))
+    if not ids:
+        raise ConfigError("the ID list is empty", path=path)
+    return tuple(ids)
+
+
+def camera_name(path: str | Path) -> str:
+    """Camera of a media file: its file name without the extension (``dorsal1.mp4``)."""
+    return Path(path).stem
+
+
+def _detect_file(path: str, options: DetectOptions, queue=None) -> dict[str, np.ndarray]:
+    """Detect every frame of one file; returns column arrays (no pandas in the loop)."""
+    book = options.codebook()
+    frames, ids, corners, hamming, quality = [], [], [], [], []
+    done = 0
+    for index, frame in iter_frames(path):
+        for det in detect(frame, codebook=book, threshold=options.threshold,
+                          min_side_px=options.min_side_px):
+            frames.append(index)
+            ids.append(det.tag_id)
+            corners.append(det.corners)
+            hamming.append(det.hamming)
+            quality.append(det.quality)
+        done += 1
+        if queue is not None and done % _REPORT_EVERY == 0:
+            queue.put(_REPORT_EVERY)
+    if queue is not None and done % _REPORT_EVERY:
+        queue.put(done % _REPORT_EVERY)
+    return {"frame": np.asarray(frames, dtype=np.int64), "tag_id": np.asarray(ids, dtype=np.int64),
+            "corners": np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2),
+            "hamming": np.asarray(hamming, dtype=np.int64),
+            "quality": np.asarray(quality, dtype=np.float64), "n_frames": np.array(done)}
+
+
+def _to_frame(path: str, cols: dict[str, np.ndarray]) -> pd.DataFrame:
+    c = cols["corners"]
+    data = {"source": path, "camera": camera_name(path), "frame": cols["frame"],
+            "tag_id": cols["tag_id"]}
+    for i in range(4):
+        data[f"u{i}"], data[f"v{i}"] = c[:, i, 0], c[:, i, 1]
+    centre = _diagonal_centres(c)
+    data["uc"], data["vc"] = centre[:, 0], centre[:, 1]
+    data["hamming"], data["quality"] = cols["hamming"], cols["quality"]
+    return pd.DataFrame(data, columns=DETECTIONS.names)
+
+
+def _diagonal_centres(corners: np.ndarray) -> np.ndarray:
+    """Intersections of the diagonals of quads (N, 4, 2)."""
+    if len(corners) == 0:
+        return np.zeros((0, 2))
+    p, r = corners[:, 0], corners[:, 2] - corners[:, 0]
+    q, s = corners[:, 1], corners[:, 3] - corners[:, 1]
+    cross = r[:, 0] * s[:, 1] - r[:, 1] * s[:, 0]
+    t = ((q - p)[:, 0] * s[:, 1] - (q - p)[:, 1] * s[:, 0]) / cross
+    return p + t[:, None] * r
+
+
+def detect_files(paths: Sequence[str | Path], options: DetectOptions | None = None, *,
+                 jobs: int | None = None, progress: Progress | None = None) -> pd.DataFrame:
+    """Detect tags in every frame of every file; one ``detections`` table.
+
+    Parameters
+    ----------
+    paths : sequence of path
+        Images (one frame each) or videos; the camera name is the file's stem.
+    options : DetectOptions
+    jobs : int, optional
+        Worker processes (default: all cores, at most one per file); 1 runs in-process.
+    progress : callable, optional
+        Called as frames complete.
+
+    Raises
+    ------
+    InputError
+        Naming the first unreadable file; files are probed before any work starts.
+    """
+    options = options or DetectOptions()
+    options.codebook()  # fail early on a bad list
+    paths = [str(p) for p in paths]
+    if not paths:
+        raise InputError("no input files given")
+    total = sum(probe(p).n_frames for p in paths)
+    jobs = max(1, min(jobs or os.cpu_count() or 1, len(paths)))
+    results: dict[str, dict] = {}
+    done = 0
+    if jobs == 1:
+        for path in paths:
+            cols = _detect_file(path, options)
+            results[path] = cols
+            done += int(cols["n_frames"])
+            if progress:
+                progress(done, total)
+    else:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        with ctx.Manager() as manager, ProcessPoolExecutor(jobs, mp_context=ctx) as pool:
+            queue = manager.Queue()
+            futures = {pool.submit(_detect_file, p, options, queue): p for p in paths}
+            pending = set(futures)
+            while pending:
+                finished, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+                while not queue.empty():
+                    done += queue.get()
+                if progress:
+                    progress(min(done, total), total)
+                for fut in finished:
+                    results[futures[fut]] = fut.result()  # re-raises a worker's error
+    frames = [_to_frame(p, results[p]) for p in paths]
+    return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(columns=DETECTIONS.names)

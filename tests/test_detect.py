@@ -1,0 +1,212 @@
+"""Tests of the single-frame BEEtag detector (gaptrack.tags.detect)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from gaptrack.errors import InputError
+from gaptrack.tags.codebook import Codebook, code_list, tag_image
+from gaptrack.tags.detect import Detection, detect
+
+REAL = Path(__file__).parents[1] / ".." / "shared" / "fixtures" / "real"
+SS = 4  # supersampling factor of the synthetic renderer
+CELL = 16  # source px per cell
+
+
+def render(
+    tag_id: int,
+    corners: np.ndarray,
+    background: np.ndarray,
+    *,
+    black: float = 20.0,
+    white: float = 230.0,
+) -> np.ndarray:
+    """Paint a tag (one white margin cell) whose outer black corners land on ``corners``.
+
+    Pixel centres are integers: source cell k spans [k c - 0.5, (k + 1) c - 0.5], so the
+    black square spans [c - 0.5, 10 c - 0.5]. The warp runs at SS x resolution, where
+    low-res pixel u has centre SS u + (SS - 1) / 2, and is area-averaged back down.
+    """
+    cells = tag_image(tag_id, margin_cells=1).astype(np.float32)
+    src_img = black + (white - black) * np.kron(cells, np.ones((CELL, CELL), np.float32))
+    lo, hi = CELL - 0.5, 10 * CELL - 0.5
+    src = np.array([[lo, lo], [hi, lo], [hi, hi], [lo, hi]], np.float32)
+    dst = (SS * corners + (SS - 1) / 2).astype(np.float32)
+    hom = cv2.getPerspectiveTransform(src, dst)
+    h, w = background.shape
+    size = (w * SS, h * SS)
+    tag = cv2.warpPerspective(src_img, hom, size, flags=cv2.INTER_LINEAR)
+    mask = cv2.warpPerspective(np.ones_like(src_img), hom, size, flags=cv2.INTER_LINEAR)
+    up = cv2.resize(background.astype(np.float32), size, interpolation=cv2.INTER_NEAREST)
+    up = np.where(mask > 0.5, tag, up)
+    return cv2.resize(up, (w, h), interpolation=cv2.INTER_AREA)
+
+
+def square(rng: np.random.Generator, side: float, centre, angle: float, persp: float):
+    """Corners (4, 2) of a rotated square with random perspective-like jitter."""
+    sq = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * side / 2
+    c, s = np.cos(angle), np.sin(angle)
+    pts = sq @ np.array([[c, -s], [s, c]]).T
+    return pts + rng.uniform(-persp, persp, (4, 2)) * side + np.asarray(centre, float)
+
+
+def finish(img: np.ndarray, rng, noise: float = 0.0, blur: float = 0.0) -> np.ndarray:
+    if blur > 0:
+        img = cv2.GaussianBlur(img, (0, 0), blur)
+    return (img + rng.normal(0.0, noise, img.shape)).clip(0, 255).astype(np.uint8)
+
+
+IDS = code_list("master")
+
+
+def one_tag(rng, side, angle, persp=0.06, noise=2.0, blur=0.0, bg=180.0):
+    tag_id = int(rng.choice(IDS))
+    n = int(2 * side + 40)
+    corners = square(
+        rng, side, (n / 2 + rng.uniform(-2, 2), n / 2 + rng.uniform(-2, 2)), angle, persp
+    )
+    img = render(tag_id, corners, np.full((n, n), bg))
+    return tag_id, corners, finish(img, rng, noise, blur)
+
+
+@pytest.mark.parametrize("side", [14, 20, 30, 60, 120, 200])
+def test_ids_corner_order_and_accuracy(side):
+    rng = np.random.default_rng(side)
+    errors = []
+    for k in range(12):
+        angle = k * np.pi / 2 if k < 4 else rng.uniform(0, 2 * np.pi)
+        blur = 0.0 if side < 20 else 0.6
+        tag_id, corners, img = one_tag(rng, side, angle, blur=blur)
+        found = detect(img)
+        assert [d.tag_id for d in found] == [tag_id]
+        d = found[0]
+        assert isinstance(d, Detection) and d.corners.shape == (4, 2) and d.hamming == 0
+        assert 0.5 <= d.quality <= 1.0
+        err = np.linalg.norm(d.corners - corners, axis=1)  # same order, not any rotation
+        assert err.max() < 0.5
+        errors.append(err)
+        true_front = 0.5 * (corners[1] + corners[2]) - corners.mean(0)
+        assert np.dot(d.front_direction, true_front / np.linalg.norm(true_front)) > 0.99
+        np.testing.assert_allclose(d.centre, corners.mean(0), atol=0.1 * side)
+    rms = np.sqrt(np.mean(np.square(errors)))
+    assert rms < (0.1 if side >= 30 else 0.15)
+
+
+def test_subpixel_accuracy_30px_noise2():
+    rng = np.random.default_rng(7)
+    errors = []
+    for _ in range(25):
+        _, corners, img = one_tag(rng, 30 + rng.uniform(0, 5), rng.uniform(0, 6.3), blur=0.7)
+        (d,) = detect(img)
+        errors.append(d.corners - corners)
+    assert np.sqrt(np.mean(np.sum(np.square(errors), axis=-1))) <= 0.1
+
+
+def test_several_tags_in_one_frame_and_input_kinds():
+    rng = np.random.default_rng(3)
+    img = np.full((300, 400), 150.0)
+    truth = {}
+    for i, tag_id in enumerate(IDS[[10, 500, 4000]]):
+        corners = square(rng, 50, (80 + 120 * i, 150), rng.uniform(0, 6.3), 0.05)
+        img = render(int(tag_id), corners, img)
+        truth[int(tag_id)] = corners
+    grey = finish(img, rng, 2.0)
+    for frame in (grey, cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR), grey.astype(np.uint16) * 16):
+        found = detect(frame)
+        assert sorted(d.tag_id for d in found) == sorted(truth)
+        for d in found:
+            assert np.abs(d.corners - truth[d.tag_id]).max() < 0.3
+
+
+def test_bit_errors_corrected_but_never_a_wrong_id():
+    rng = np.random.default_rng(11)
+    book = Codebook.named("rotation-safe")
+    ids = code_list("rotation-safe")
+    for _ in range(10):
+        tag_id = int(rng.choice(ids))
+        n = 120
+        corners = square(rng, 60, (60, 60), rng.uniform(0, 6.3), 0.03)
+        img = render(tag_id, corners, np.full((n, n), 200.0))
+        cells = rng.choice(25, size=2, replace=False)
+        hom = cv2.getPerspectiveTransform(
+            np.array([[0, 0], [9, 0], [9, 9], [0, 9]], np.float32), corners.astype(np.float32)
+        )
+        for k, c in enumerate(cells):
+            r, col = divmod(int(c), 5)
+            centre = cv2.perspectiveTransform(np.array([[[col + 2.5, r + 2.5]]], np.float32), hom)
+            u, v = centre[0, 0].astype(int)
+            patch = img[v - 1 : v + 2, u - 1 : u + 2]
+            flipped = np.where(patch.mean() > 125, 20.0, 230.0)
+            if k == 0:
+                one = img.copy()
+                one[v - 1 : v + 2, u - 1 : u + 2] = flipped
+            img[v - 1 : v + 2, u - 1 : u + 2] = flipped
+        # one confidently wrong bit: not corrected (never flip a clear bit) or correct ID
+        for frame in (one, img):
+            found = detect(finish(frame, rng, 2.0), codebook=book)
+            assert all(d.tag_id == tag_id for d in found)
+
+
+def test_no_false_positives_on_noise_and_texture():
+    rng = np.random.default_rng(5)
+    books = [Codebook.named("master"), Codebook.named("rotation-safe")]
+    for i in range(200):
+        if i % 2:
+            img = rng.integers(0, 256, (160, 200), dtype=np.uint8)
+        else:
+            coarse = rng.integers(0, 256, (rng.integers(5, 40), rng.integers(5, 40)))
+            img = cv2.resize(coarse.astype(np.uint8), (200, 160), interpolation=cv2.INTER_NEAREST)
+            img = finish(img.astype(np.float32), rng, 3.0, rng.uniform(0, 1.5))
+        assert detect(img, codebook=books[i % 4 // 2]) == []
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        np.zeros((20, 20, 2), np.uint8),
+        np.zeros((20, 20), np.float32),
+        np.zeros((0, 0), np.uint8),
+        np.zeros((2, 20, 20, 3), np.uint8),
+        [[0, 1], [2, 3]],
+    ],
+)
+def test_bad_input_raises(bad):
+    with pytest.raises(InputError):
+        detect(bad)
+
+
+def _real(name: str) -> Path:
+    path = REAL / "beetag" / name
+    if not path.exists():
+        pytest.skip(f"real fixtures absent ({REAL})")
+    return path
+
+
+def test_real_bumblebee_scale_example():
+    img = cv2.imread(str(_real("scaleExample.png")), cv2.IMREAD_UNCHANGED)
+    found = detect(img)
+    assert [d.tag_id for d in found] == [2615]
+    side = np.linalg.norm(found[0].corners - np.roll(found[0].corners, -1, axis=0), axis=1)
+    assert 40 < side.mean() < 60
+
+
+def test_real_keyed_sheet_0_99():
+    pdfium = pytest.importorskip("pypdfium2")
+    pdf = pdfium.PdfDocument(str(_real("0-99keyed.pdf")))
+    img = pdf[0].render(scale=2, grayscale=True).to_numpy()
+    img = img[..., 0] if img.ndim == 3 else img
+    # the sheet's labels are the IDs themselves, which are rotation-safe[0:100]
+    labelled = code_list("rotation-safe")[:100]
+    found = detect(img, codebook="rotation-safe")
+    assert sorted(d.tag_id for d in found) == labelled.tolist()
+    # 8 of them (135, 136, 228, 235, 260, 267, 359, 360) are not in the master list
+    in_master = labelled[np.isin(labelled, code_list("master"))]
+    found = detect(img, codebook="master")
+    assert sorted(d.tag_id for d in found) == in_master.tolist()
+    assert all(d.hamming == 0 and d.quality > 0.9 for d in found)
+    # printed upright: the front (arrow) points to +u on the sheet
+    assert all(d.front_direction[0] > 0.99 for d in found)
