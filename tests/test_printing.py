@@ -14,7 +14,7 @@ from numpy.typing import NDArray
 
 from gaptrack.errors import ConfigError
 from gaptrack.tags import Codebook, code_list
-from gaptrack.tags.printing import PAPER_SIZES_MM, TagPlacement, make_sheet, parse_ids
+from gaptrack.tags.printing import PAPER_SIZES_MM, PrintedTag, make_sheet, parse_ids
 
 pdfium = pytest.importorskip("pypdfium2")
 
@@ -42,7 +42,7 @@ def pdf_page_sizes_mm(path: Path) -> list[tuple[float, float]]:
         doc.close()
 
 
-def read_cells(gray: NDArray[np.uint8], tag: TagPlacement, dpi: float) -> NDArray[np.uint8]:
+def read_cells(gray: NDArray[np.uint8], tag: PrintedTag, dpi: float) -> NDArray[np.uint8]:
     """The 9x9 cells (1 = white) of a tag at its known place, sampled at cell centres."""
     cell = tag.size_mm / 9 * dpi / 25.4
     u0, v0 = tag.corners_px(dpi)[0]
@@ -56,7 +56,7 @@ def read_cells(gray: NDArray[np.uint8], tag: TagPlacement, dpi: float) -> NDArra
     return bits
 
 
-def read_tag(gray: NDArray[np.uint8], tag: TagPlacement, dpi: float, list_name: str) -> int:
+def read_tag(gray: NDArray[np.uint8], tag: PrintedTag, dpi: float, list_name: str) -> int:
     """Decode one upright tag: check the black and white rings, decode the data cells."""
     bits = read_cells(gray, tag, dpi)
     ring = np.ones((9, 9), dtype=bool)
@@ -284,3 +284,20 @@ def test_parse_ids():
 def test_parse_ids_rejects(text):
     with pytest.raises(ConfigError):
         parse_ids(text)
+
+
+def test_pdf_sheet_round_trips_through_the_detector(tmp_path):
+    """Rasterise a printed PDF and find every tag with gaptrack's own detector."""
+    from gaptrack.tags.detect import detect
+
+    ids = [int(i) for i in code_list("master")[100:130]]
+    layout = make_sheet(ids, 12.0, tmp_path / "sheet.pdf")
+    dpi = 150
+    gray = render_pdf(layout.files[0], dpi)[0]
+    found = {d.tag_id: d for d in detect(gray)}
+    assert set(found) == set(ids)
+    # pdfium rounds the page up to whole pixels: use the raster's actual scale per axis
+    scale = np.array(gray.shape[::-1]) / np.array(layout.page_size_mm)
+    for tag in layout.tags:
+        corners = np.asarray(tag.corners_mm) * scale - 0.5
+        np.testing.assert_allclose(found[tag.tag_id].corners, corners, atol=0.15)

@@ -100,7 +100,9 @@ def tags_print(
     ids: Annotated[str, typer.Argument(help="IDs to print, e.g. '1,5,10-20'.")],
     size_mm: Annotated[float, typer.Option("--size-mm", help="Side of the black square, mm.")],
     output: Annotated[Path, typer.Option("-o", "--output", help="sheet.pdf, .svg or .png")],
-    list_name: Annotated[str, typer.Option("--list", help="Code list the IDs come from.")] = "master",
+    list_name: Annotated[
+        str, typer.Option("--list", help="Code list the IDs come from.")
+    ] = "master",
     paper: Annotated[str, typer.Option(help="A4 or Letter.")] = "A4",
     dpi: Annotated[int, typer.Option(help="Resolution of PNG sheets.")] = 600,
     force: Annotated[bool, typer.Option("--force", help="Overwrite an existing sheet.")] = False,

@@ -9,6 +9,7 @@ A tag lies flat on its tower, centred, its front (tag-frame x) along object +x.
 
 from __future__ import annotations
 
+import importlib.util
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,8 +20,17 @@ from numpy.typing import NDArray
 
 from gaptrack.errors import ConfigError, InputError
 
-OBJECT_DIR = Path(__file__).resolve().parents[3] / "calibration"
-"""The repository's ``calibration/`` folder of object definitions (source checkouts)."""
+
+def _object_dir() -> Path:
+    """The shipped object definitions: the repository's top-level ``calibration/`` folder,
+    installed as the data package ``gaptrack.objects`` (editable installs: the folder)."""
+    spec = importlib.util.find_spec("gaptrack.objects")
+    if spec is not None and spec.submodule_search_locations:
+        return Path(next(iter(spec.submodule_search_locations)))
+    return Path(__file__).resolve().parents[3] / "calibration"
+
+
+OBJECT_DIR = _object_dir()
 
 _CORNERS_TAG = np.array([[-0.5, 0.5, 0.0], [0.5, 0.5, 0.0], [0.5, -0.5, 0.0], [-0.5, -0.5, 0.0]])
 

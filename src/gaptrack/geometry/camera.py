@@ -154,5 +154,6 @@ class Camera:
             out = (homog @ self._k_inv.T)[:, :2]
         else:
             criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)
-            out = cv2.undistortPoints(flat, self.K, self.dist, R=None, P=None, criteria=criteria)[:, 0]
+            out = cv2.undistortPoints(flat, self.K, self.dist, R=None, P=None,
+                                      criteria=criteria)[:, 0]
         return out.reshape(uv.shape)

@@ -79,6 +79,8 @@ def matrix_to_euler(R: ArrayLike) -> tuple[NDArray, NDArray, NDArray]:
     cos_pitch = np.hypot(R[..., 0, 0], R[..., 1, 0])
     pitch = np.arctan2(R[..., 2, 0], cos_pitch)
     locked = cos_pitch < 1e-9
-    yaw = np.where(locked, np.arctan2(-R[..., 0, 1], R[..., 1, 1]), np.arctan2(R[..., 1, 0], R[..., 0, 0]))
+    yaw = np.where(
+        locked, np.arctan2(-R[..., 0, 1], R[..., 1, 1]), np.arctan2(R[..., 1, 0], R[..., 0, 0])
+    )
     roll = np.where(locked, 0.0, np.arctan2(R[..., 2, 1], R[..., 2, 2]))
     return yaw, pitch, roll

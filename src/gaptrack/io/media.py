@@ -123,35 +123,55 @@ def to_grey(image: NDArray, path: str | Path | None = None) -> NDArray:
 
 
 class VideoWriter:
-    """Write grey uint8 frames to a video atomically (MPEG-4 Part 2 in .mp4 by default).
+    """Write grey uint8 frames to an H.264 video atomically (PyAV's libx264).
 
-    Use as a context manager; the file appears under its final name only after a
-    clean close, so an interrupted render never leaves a truncated video behind.
+    H.264 because every player, OpenCV and rerun's viewer decode it, and it stores the
+    studio's noisy frames at half the size of OpenCV's MPEG-4 Part 2 (OpenCV's wheels
+    cannot encode H.264). ``crf`` sets the quality (lower is better; 18 is visually
+    lossless). Use as a context manager: the file appears under its final name only
+    after a clean close, so an interrupted render never leaves a truncated video.
     """
 
     def __init__(self, path: str | Path, fps: float, size: tuple[int, int], *,
-                 fourcc: str = "mp4v", force: bool = True):
+                 crf: int = 18, force: bool = True):
         self.path = Path(path)
-        self.fps, self.size, self.fourcc, self.force = fps, size, fourcc, force
+        self.fps, self.size, self.crf, self.force = fps, size, crf, force
         self._ctx = None
-        self._writer: cv2.VideoWriter | None = None
+        self._container = None
+        self._stream = None
 
     def __enter__(self) -> VideoWriter:
+        from fractions import Fraction
+
+        import av
+
         self._ctx = atomic_path(self.path, force=self.force)
         tmp = self._ctx.__enter__()
-        self._writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*self.fourcc), self.fps,
-                                       self.size, isColor=False)
-        if not self._writer.isOpened():
-            self._ctx.__exit__(InputError, None, None)
-            raise InputError(f"cannot open a {self.fourcc} video writer", path=self.path)
+        try:
+            self._container = av.open(str(tmp), mode="w", format="mp4")
+            rate = Fraction(self.fps).limit_denominator(1000)
+            stream = self._container.add_stream("libx264", rate=rate)
+            stream.width, stream.height = self.size
+            stream.pix_fmt = "yuv420p"
+            stream.options = {"crf": str(self.crf), "preset": "fast"}
+            self._stream = stream
+        except (av.FFmpegError, ValueError) as err:
+            self._ctx.__exit__(type(err), err, None)
+            raise InputError(f"cannot open an H.264 video writer ({err})", path=self.path) from err
         return self
 
     def write(self, frame: NDArray[np.uint8]) -> None:
+        import av
+
         if frame.dtype != np.uint8 or frame.shape != (self.size[1], self.size[0]):
             raise InputError(f"frame must be uint8 of shape {(self.size[1], self.size[0])}",
                              path=self.path)
-        self._writer.write(frame)
+        for packet in self._stream.encode(av.VideoFrame.from_ndarray(frame, format="gray")):
+            self._container.mux(packet)
 
     def __exit__(self, exc_type, exc, tb) -> bool:
-        self._writer.release()
+        if exc_type is None:
+            for packet in self._stream.encode():
+                self._container.mux(packet)
+        self._container.close()
         return bool(self._ctx.__exit__(exc_type, exc, tb))

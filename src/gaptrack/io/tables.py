@@ -78,8 +78,8 @@ def _cols(spec: str) -> tuple[Column, ...]:
 
 
 def _corner_cols(prefix: str = "") -> str:
-    lines = [f"{prefix}u{i} float64 px | corner {i} column (origin top-left, pixel centres at integers)\n"
-             f"{prefix}v{i} float64 px | corner {i} row" for i in range(4)]
+    lines = [f"{prefix}u{i} float64 px | corner {i} column (origin top-left, pixel centres "
+             f"at integers)\n{prefix}v{i} float64 px | corner {i} row" for i in range(4)]
     return "\n".join(lines)
 
 
@@ -98,7 +98,9 @@ p1 float64 - | tangential distortion
 p2 float64 - | tangential distortion
 k3 float64 - | radial distortion
 """ + "\n".join(
-    f"r{i}{j} float64 - | world-to-camera rotation R[{i - 1}, {j - 1}]" for i in (1, 2, 3) for j in (1, 2, 3)
+    f"r{i}{j} float64 - | world-to-camera rotation R[{i - 1}, {j - 1}]"
+    for i in (1, 2, 3)
+    for j in (1, 2, 3)
 ) + """
 tx float64 m | world-to-camera translation t[0]
 ty float64 m | world-to-camera translation t[1]
@@ -138,7 +140,7 @@ theta0_deg float64 deg | angle of incidence |yaw| at encounter
 head_bridged bool - | the head reached the far edge above surface level
 traversed bool - | the CoM reached the far side
 outcome string - | traversed or fell
-max_reach_m float64 m | how far beyond the near edge the head got before falling below surface level (NaN if it bridged)
+max_reach_m float64 m | how far past the near edge the head got above the surface (NaN: bridged)
 """))
 
 TRUTH_BODY = TableSchema("truth_body", "frame of the simulated body (track frame)", _cols("""

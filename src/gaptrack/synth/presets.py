@@ -105,7 +105,7 @@ ANIMAL = StudioPreset(
 
 ROBOT = StudioPreset(
     name="robot",
-    body=BodySpec(0.25, 0.16, 0.04, TEMPLATE_PRESETS["robot"], tag_id=1041,
+    body=BodySpec(0.25, 0.16, 0.04, TEMPLATE_PRESETS["robot"], tag_id=1039,
                   tag_size_m=0.050, tag_offset_m=(0.0, 0.0, 0.023), albedo=0.35),
     width=1920, height=1080, gap_depth_bl=0.3, speed_m_s=1.5, stride_hz=6.0,
     bounce_fraction=0.20, surface_albedo=(0.55, 0.9), view_scale_m=1.1,

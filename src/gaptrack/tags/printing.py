@@ -7,10 +7,10 @@ side, an arrow points forward and the tag's ID is printed above the arrow, so th
 can be glued facing forward. Arrow and label lie outside the cut line: the piece cut out
 carries only the tag and its white margin, so nothing dark sits next to the black border.
 
-Page coordinates (:class:`SheetLayout`, :class:`TagPlacement`) are millimetres from the
+Page coordinates (:class:`SheetLayout`, :class:`PrintedTag`) are millimetres from the
 page's top-left corner, x to the right and y down, like image pixels. A point at
 ``(x_mm, y_mm)`` appears in a rendering at ``dpi`` at pixel coordinates
-``mm * dpi / 25.4 - 0.5`` (pixel centres at integers, see :meth:`TagPlacement.corners_px`).
+``mm * dpi / 25.4 - 0.5`` (pixel centres at integers, see :meth:`PrintedTag.corners_px`).
 
 Print at 100 % ("actual size"); the footer of each page carries a 50 mm scale bar to
 check the printer.
@@ -66,7 +66,7 @@ _RC = {
 
 
 @dataclass(frozen=True)
-class TagPlacement:
+class PrintedTag:
     """Where one tag was drawn.
 
     Attributes
@@ -115,7 +115,7 @@ class SheetLayout:
     size_mm : float
     list_name : str
     n_pages : int
-    tags : tuple of TagPlacement
+    tags : tuple of PrintedTag
         In the order of the requested IDs.
     """
 
@@ -125,9 +125,9 @@ class SheetLayout:
     size_mm: float
     list_name: str
     n_pages: int
-    tags: tuple[TagPlacement, ...]
+    tags: tuple[PrintedTag, ...]
 
-    def on_page(self, page: int) -> list[TagPlacement]:
+    def on_page(self, page: int) -> list[PrintedTag]:
         """Placements on one 0-based page."""
         return [t for t in self.tags if t.page == page]
 
@@ -339,7 +339,7 @@ def _plan(
     gap: float,
     cut: float,
     label_pt: float,
-) -> tuple[list[TagPlacement], int]:
+) -> tuple[list[PrintedTag], int]:
     """Grid of equal slots (cut box, then arrow column), filled row by row, page by page."""
     box = size + 2 * cut
     font_mm = label_pt * _MM_PER_INCH / _PT_PER_INCH
@@ -368,7 +368,7 @@ def _plan(
         centre_y = margin + row * (slot_h + gap) + above
         arrow_x = slot_x + box + _ARROW_PAD_MM
         placements.append(
-            TagPlacement(
+            PrintedTag(
                 tag_id=tag_id,
                 page=k // per_page,
                 x_mm=slot_x + cut,
@@ -386,7 +386,7 @@ def _plan(
 
 
 def _draw_page(
-    placements: list[TagPlacement],
+    placements: list[PrintedTag],
     page: tuple[float, float],
     cut: float,
     label_pt: float,

@@ -165,4 +165,4 @@ def detect_files(paths: Sequence[str | Path], options: DetectOptions | None = No
                 for fut in finished:
                     results[futures[fut]] = fut.result()  # re-raises a worker's error
     frames = [_to_frame(p, results[p]) for p in paths]
-    return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(columns=DETECTIONS.names)
+    return pd.concat(frames, ignore_index=True)
