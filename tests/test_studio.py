@@ -20,6 +20,7 @@ from gaptrack.synth.render import Renderer, finish
 from gaptrack.synth.scenes import Placement, accuracy_object, tag_board_quads
 from gaptrack.synth.studio import RenderSettings, simulate_session
 from gaptrack.synth.trial import TrialSpec, simulate_motion
+from gaptrack.tags.codebook import TAG_CORNERS
 from gaptrack.tags.detect import detect
 from gaptrack.template import max_gap
 
@@ -58,7 +59,7 @@ def test_reprojected_truth_matches_stored_corners(session):
     R = Rotation.from_quat(tags[["qx", "qy", "qz", "qw"]].to_numpy()).as_matrix()
     centre = tags[["x_m", "y_m", "z_m"]].to_numpy()
     s = tags["size_m"].to_numpy()[:, None, None]
-    local = np.array([[-0.5, 0.5, 0], [0.5, 0.5, 0], [0.5, -0.5, 0], [-0.5, -0.5, 0]]) * s
+    local = TAG_CORNERS * s
     world = centre[:, None, :] + np.einsum("nij,nkj->nki", R, local)
     for row in corners.itertuples(index=False):
         uv = cams[row.camera].project(world[row.frame])

@@ -219,4 +219,4 @@ def simulate(
 
     with bar:
         simulate_session(studio, trials, output, settings=settings, force=force, progress=update)
-    typer.echo(f"wrote a {studio.name} session with {len(trials)} trial(s) to {output}")
+    typer.echo(f"wrote {studio.name} session ({len(trials)} trial(s)) to {output}")

@@ -19,6 +19,7 @@ import pandas as pd
 from numpy.typing import NDArray
 
 from gaptrack.errors import ConfigError, InputError
+from gaptrack.tags.codebook import TAG_CORNERS
 
 
 def _object_dir() -> Path:
@@ -32,7 +33,6 @@ def _object_dir() -> Path:
 
 OBJECT_DIR = _object_dir()
 
-_CORNERS_TAG = np.array([[-0.5, 0.5, 0.0], [0.5, 0.5, 0.0], [0.5, -0.5, 0.0], [-0.5, -0.5, 0.0]])
 
 
 @dataclass(frozen=True)
@@ -46,7 +46,7 @@ class TagPlacement:
 
     def corners(self) -> NDArray[np.float64]:
         """Outer-corner positions in the object frame, shape (4, 3), docs/conventions.md order."""
-        return self.centre + (self.size_m * _CORNERS_TAG) @ self.R.T
+        return self.centre + (self.size_m * TAG_CORNERS) @ self.R.T
 
 
 @dataclass(frozen=True)

@@ -41,11 +41,11 @@ from gaptrack.synth.scenes import (
     track_quads,
 )
 from gaptrack.synth.trial import PHASES, Motion, TrialSpec, simulate_motion
+from gaptrack.tags.codebook import TAG_CORNERS
 
 Progress = Callable[[str, int, int], None]
 """Callback ``progress(task, done, total)`` for long renders."""
 
-_CORNERS_TAG = np.array([[-0.5, 0.5, 0.0], [0.5, 0.5, 0.0], [0.5, -0.5, 0.0], [-0.5, -0.5, 0.0]])
 
 
 @dataclass(frozen=True)
@@ -87,7 +87,7 @@ def quaternion(R: NDArray) -> NDArray:
 
 def project_tag(camera: Camera, R: NDArray, centre: NDArray, size: float) -> NDArray:
     """Pixel positions (..., 5, 2) of a tag's four corners and centre."""
-    local = np.vstack([_CORNERS_TAG * size, [[0.0, 0.0, 0.0]]])  # (5, 3)
+    local = np.vstack([TAG_CORNERS * size, [[0.0, 0.0, 0.0]]])  # (5, 3)
     world = centre[..., None, :] + local @ np.swapaxes(R, -1, -2)
     return camera.project(world)
 
@@ -99,7 +99,7 @@ def _visible(renderer: Renderer, R: NDArray, centre: NDArray, size: float,
                          & (uv[:4, 1] >= 0) & (uv[:4, 1] <= cam.height - 1)))
     if not inside or np.dot(R[:, 2], cam.centre - centre) <= 0:
         return False
-    world = centre + (_CORNERS_TAG * size) @ R.T
+    world = centre + (TAG_CORNERS * size) @ R.T
     return not bool(renderer.occluded(world).any())
 
 

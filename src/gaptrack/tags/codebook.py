@@ -31,6 +31,9 @@ CODE_SIZE = 5
 TAG_CELLS = CODE_SIZE + 4  # code + white ring + black ring
 LIST_NAMES = ("master", "rotation-safe", "robust")
 _WEIGHTS = (1 << np.arange(24, -1, -1)).astype(np.int64)
+TAG_CORNERS = np.array([[-0.5, 0.5, 0.0], [0.5, 0.5, 0.0], [0.5, -0.5, 0.0], [-0.5, -0.5, 0.0]])
+"""Outer corners of a tag of side 1 in the tag frame, in the order of docs/conventions.md."""
+TAG_CORNERS.setflags(write=False)
 
 
 def _check_bits(data: NDArray[np.uint8]) -> NDArray[np.uint8]:
