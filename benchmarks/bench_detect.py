@@ -1,0 +1,151 @@
+"""Detector benchmark (issue 3): accuracy on the studio set, false positives, speed.
+
+Run from the repository root::
+
+    pip install -e ".[bench]" && python benchmarks/bench_detect.py            # full run
+    python benchmarks/bench_detect.py --quick                                  # smoke run
+
+Prints a Markdown report (paste it into docs/benchmarks.md). Speed is measured side by
+side in one run, detector calls interleaved frame by frame on the same frames, and
+reported as medians and ratios, because the machines are shared and noisy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import tempfile
+import time
+from datetime import date
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from gaptrack.io.media import VideoWriter, iter_frames
+from gaptrack.synth.benchset import bench_images, tag_free_images
+from gaptrack.tags.codebook import Codebook
+from gaptrack.tags.detect import detect
+
+BINS = [(10, 14), (14, 20), (20, 30), (30, 60), (60, 1000)]
+
+
+def _match(found, image):
+    """Per true tag: detected corners (or None); plus the count of wrong-ID detections."""
+    by_id = {d.tag_id: d for d in found}
+    wrong = sum(1 for d in found if d.tag_id not in set(image.tag_ids.tolist()))
+    return [by_id.get(int(t)) for t in image.tag_ids], wrong
+
+
+def accuracy(n_images: int, noise: float, seed: int) -> dict:
+    """Recall per projected-size bin, RMS corner error, wrong IDs."""
+    sizes = [14, 16, 18, 20, 24, 30, 40, 60, 100, 150]
+    book = Codebook.named("master")
+    rows, wrong_total = [], 0
+    for image in bench_images(n_images, sizes, noise_sigma=noise, seed=seed):
+        found = detect(image.image, codebook=book)
+        matched, wrong = _match(found, image)
+        wrong_total += wrong
+        for k, det in enumerate(matched):
+            err = None if det is None else det.corners - image.corners[k]
+            rows.append((image.min_side_px[k], image.side_px[k], image.tilt_deg[k], err))
+    return {"rows": rows, "wrong": wrong_total, "n_images": n_images, "noise": noise}
+
+
+def accuracy_table(result: dict) -> str:
+    lines = [f"Studio set: {result['n_images']} frames 1280x1024, 6 tags each, tilt up to 60 deg, "
+             f"noise sigma {result['noise']:g}, motion blur up to 1.5 px, vignetting 0.3, "
+             "uneven light, dark clutter. Size = shortest projected side.", "",
+             "| size (px) | tags | recall | RMS corner error (px) |", "|---|---|---|---|"]
+    for lo, hi in BINS:
+        sel = [r for r in result["rows"] if lo <= r[0] < hi]
+        if not sel:
+            continue
+        hits = [r[3] for r in sel if r[3] is not None]
+        rms = np.sqrt(np.mean(np.sum(np.concatenate(hits) ** 2, axis=1))) if hits else np.nan
+        label = f"{lo}-{hi}" if hi < 1000 else f">= {lo}"
+        lines.append(f"| {label} | {len(sel)} | {len(hits) / len(sel):.2%} | {rms:.3f} |")
+    lines.append(f"\nWrong IDs: **{result['wrong']}**.")
+    return "\n".join(lines)
+
+
+def false_positives(n_frames: int) -> tuple[int, int]:
+    book = Codebook.named("master")
+    count = sum(len(detect(f, codebook=book)) for f in tag_free_images(n_frames))
+    return count, n_frames
+
+
+def _speed_frames(width: int, height: int, family: str, n: int) -> list[np.ndarray]:
+    return [b.image for b in bench_images(n, [40, 60, 80, 100], tags_per_image=4,
+                                          max_tilt_deg=40, noise_sigma=2.0, blur_px=0.5,
+                                          width=width, height=height, family=family,
+                                          seed=11, supersample=2)]
+
+
+def speed(width: int, height: int, n: int) -> dict[str, float]:
+    """Median ms per frame for each detector on frames with the same tag sizes and poses."""
+    frames = {f: _speed_frames(width, height, f, n) for f in ("beetag", "aruco-5x5",
+                                                              "apriltag-36h11")}
+    aruco = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_5X5_1000),
+                                    cv2.aruco.DetectorParameters())
+    detectors = {
+        "gaptrack BEEtag (full frame)": ("beetag", lambda im: detect(im)),
+        "OpenCV ArUco DICT_5X5_1000": ("aruco-5x5", lambda im: aruco.detectMarkers(im)),
+    }
+    try:
+        from pupil_apriltags import Detector
+
+        april = Detector(families="tag36h11", nthreads=1)
+        detectors["AprilTag 3 tag36h11 (pupil-apriltags)"] = ("apriltag-36h11", april.detect)
+    except ImportError:
+        pass
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "frames.mp4"
+        with VideoWriter(path, 500.0, (width, height)) as writer:
+            for f in frames["beetag"]:
+                writer.write(f)
+        times = {name: [] for name in detectors} | {"H.264 decode only": []}
+        for _ in range(3):  # repeat passes, interleaving detectors frame by frame
+            for i in range(n):
+                for name, (family, run) in detectors.items():
+                    t0 = time.perf_counter()
+                    run(frames[family][i])
+                    times[name].append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            count = sum(1 for _ in iter_frames(path))
+            times["H.264 decode only"].extend([(time.perf_counter() - t0) / count] * count)
+    return {name: 1000 * float(np.median(t)) for name, t in times.items()}
+
+
+def speed_table(results: dict[tuple[int, int], dict[str, float]]) -> str:
+    lines = ["| detector | " + " | ".join(f"{w}x{h} ms/frame (frames/s)" for w, h in results)
+             + " | throughput vs ArUco |", "|---|" + "---|" * (len(results) + 1)]
+    names = next(iter(results.values())).keys()
+    for name in names:
+        cells = [f"{r[name]:.2f} ({1000 / r[name]:.0f})" for r in results.values()]
+        ratio = ", ".join(f"{r['OpenCV ArUco DICT_5X5_1000'] / r[name]:.2f}x"
+                          for r in results.values())
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {ratio} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="small sizes, for a smoke test")
+    args = parser.parse_args()
+    n_acc, n_free, n_speed = (20, 200, 10) if args.quick else (400, 10000, 60)
+    print(f"## Detector ({date.today()}, {platform.machine()}, {platform.processor() or '?'}, "
+          f"Python {platform.python_version()}, OpenCV {cv2.__version__})\n")
+    print("### Accuracy, noise sigma 3\n")
+    print(accuracy_table(accuracy(n_acc, 3.0, seed=1)))
+    print("\n### Corner accuracy, noise sigma 2\n")
+    print(accuracy_table(accuracy(n_acc // 2, 2.0, seed=2)))
+    fp, n = false_positives(n_free)
+    print(f"\n### False positives\n\n{fp} detections in {n} tag-free frames (1280x1024, "
+          "clutter, texture, noise sigma 3, uneven light).\n")
+    print("### Speed (single thread; 4 tags of 40-100 px per frame)\n")
+    print(speed_table({(w, h): speed(w, h, n_speed) for w, h in ((1280, 1024), (1920, 1080))}))
+
+
+if __name__ == "__main__":
+    main()
