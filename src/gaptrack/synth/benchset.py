@@ -192,14 +192,14 @@ def bench_images(
             sides.append(px)
             tilts.append(tilt)
         radiance = renderer.render(samples)
-        gradient = _uneven_light(rng, width, height)
+        gradient = uneven_light(rng, width, height)
         image = finish(radiance, rng=rng, noise_sigma=noise_sigma, vignetting=vignetting,
                        lighting_gradient=gradient)
         yield BenchImage(image, ids.astype(np.int64), np.array(truth), np.array(sides),
                          np.array(tilts))
 
 
-def _uneven_light(rng: np.random.Generator, width: int, height: int) -> NDArray:
+def uneven_light(rng: np.random.Generator, width: int, height: int) -> NDArray:
     """A smooth multiplicative light field between about 0.6 and 1.1 (lamp falloff)."""
     v, u = np.mgrid[0:height, 0:width].astype(float)
     cu, cv = rng.uniform(0, width), rng.uniform(0, height)
@@ -221,4 +221,4 @@ def tag_free_images(n_images: int, *, width: int = 1280, height: int = 1024,
     for i in range(n_images):
         base = np.roll(bases[i % len(bases)], tuple(rng.integers(-200, 200, 2)), axis=(0, 1))
         yield finish(base, rng=rng, noise_sigma=noise_sigma, vignetting=0.3,
-                     lighting_gradient=_uneven_light(rng, width, height))
+                     lighting_gradient=uneven_light(rng, width, height))
