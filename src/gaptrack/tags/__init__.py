@@ -9,13 +9,18 @@ from gaptrack.tags.codebook import (
     printed_code,
     tag_image,
 )
+from gaptrack.tags.detect import Detection, detect
+from gaptrack.tags.track import track
 
 __all__ = [
     "LIST_NAMES",
     "Codebook",
     "Decoded",
+    "Detection",
     "code_list",
     "encode",
     "printed_code",
+    "detect",
     "tag_image",
+    "track",
 ]

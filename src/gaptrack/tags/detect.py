@@ -8,17 +8,23 @@ Algorithm
    not crushed into the bottom of the range.
 2. **Candidates.** The outer black square of a tag is darker than the white paper around
    it, whatever the illumination, so the image is binarised with a local-mean adaptive
-   threshold (box filter, i.e. O(1) per pixel): a pixel is dark if it lies more than ``C``
+   threshold (box filter, i.e. O(1) per pixel): a pixel is dark if it lies at least ``C``
    below the mean of its neighbourhood. ``C`` is not tuned by hand: it is
-   ``max(6, 3.5 sigma)`` where ``sigma`` is the frame's pixel noise, estimated robustly
-   from the median absolute difference of horizontally adjacent pixels, so noisy frames do
-   not flood the contour stage with speckles. Large tags, whose black ring is wider than
-   the neighbourhood, keep a closed dark band along the ring's outer edge, so one block size
-   serves all sizes. When ``min_side_px`` allows it (tags of at least 24 px), the search
-   runs on a 2x or 4x area-downscaled image, which is where the time goes; everything after
-   runs at full resolution. Outer boundaries of dark components (``RETR_CCOMP``, so tags on
-   a dark insect, inside a hole of another component, are found) are approximated by
-   polygons; convex quadrilaterals of plausible size and shape are candidates.
+   ``max(6, 3.5 sigma, 3 sigma_local)`` where ``sigma`` is the frame's pixel noise,
+   estimated robustly from the median absolute difference of horizontally adjacent
+   pixels, and ``sigma_local`` the robust spread (MAD) of pixel minus neighbourhood mean,
+   which also holds the background texture at the neighbourhood's scale; so neither
+   noise nor texture floods the contour stage with speckles. Dark pixels with fewer than
+   two dark 8-neighbours (isolated pixels, pairs, line ends) are cleared, as they cannot
+   belong to a closed ring. Large tags, whose black ring is wider than the neighbourhood,
+   keep a closed dark band along the ring's outer edge, so one block size serves all
+   sizes. When ``min_side_px`` allows it (tags of at least 24 px), the search runs on a
+   2x or 4x area-downscaled image; everything after runs at full resolution. Outer
+   boundaries of dark components (``RETR_CCOMP``, so tags on a dark insect, inside a
+   hole of another component, are found) are approximated by polygons; convex
+   quadrilaterals of plausible size and shape are candidates, and a cheap ring test on
+   the rough quad (most ring cells on the right side of the tag's own threshold) drops
+   most of the others before refinement.
 3. **Sub-pixel corners.** A first pass finds the outer edge along image normals of the
    candidate's sides (centroid of the positive, dark-to-bright outward, derivative).
    Then, through the current homography and in tag coordinates, intensity profiles are
@@ -27,8 +33,9 @@ Algorithm
    derivative lobe on the ring side and pushes the two edge estimates apart by the same
    amount, so their midpoint, the ring centre line, is unbiased; the outer edge is put
    half a cell outside it. A weighted total-least-squares line with outlier rejection is
-   fitted per side and neighbouring lines are intersected; three such passes follow,
-   and quads that do not converge (locked onto other structure) are dropped. Using whole
+   fitted per side and neighbouring lines are intersected. Such passes repeat, each quad
+   on its own, until no corner moves by more than 0.01 px (two to four passes), and quads
+   that do not converge (locked onto other structure) are dropped. Using whole
    edges rather than the corner neighbourhood keeps corners accurate under blur, where
    ``cv2.cornerSubPix`` is pulled toward the tag.
 4. **Verification and bits.** A homography maps the refined corners to the 9x9 cell grid;
@@ -67,7 +74,10 @@ _BLOCK = 13  # adaptive-threshold neighbourhood at the search scale, px
 _MIN_C = 6.0  # smallest adaptive-threshold offset, grey levels
 _SUB = np.array([-0.25, 0.0, 0.25])  # sample offsets inside a cell, cells
 _EDGE_T = np.linspace(0.12, 0.88, 16)  # sample positions along a side (fraction)
-_PROFILE_N = 17  # samples along each edge-normal profile
+_PROFILE_U = np.linspace(-1.0, 1.0, 17)  # samples along each edge-normal profile
+_CONVERGED = 0.01  # corner step below which refinement stops, px
+_NEXT = np.array([1, 2, 3, 0])  # corner k+1 (side k joins corners k and k+1)
+_PREV = np.array([3, 0, 1, 2])  # corner k-1
 
 
 @dataclass(frozen=True)
@@ -166,23 +176,63 @@ def _noise_sigma(grey: NDArray[np.uint8]) -> float:
     return 1.4826 * mad / np.sqrt(2.0)
 
 
-def _candidates(
-    grey: NDArray[np.uint8], threshold: float | None, min_side_px: float, c_offset: float
-) -> NDArray[np.float64]:
-    """Convex dark quadrilaterals, shape (N, 4, 2), px at full resolution, clockwise."""
+def _local_sigma(small: NDArray[np.uint8], mean: NDArray[np.uint8]) -> float:
+    """Robust spread of pixel minus neighbourhood mean (noise plus texture), grey levels."""
+    step = max(1, small.shape[0] // 64)
+    dev = cv2.absdiff(small[::step], mean[::step])
+    cdf = np.cumsum(np.bincount(dev.ravel(), minlength=256))
+    half = 0.5 * cdf[-1]
+    k = int(np.searchsorted(cdf, half))
+    below = cdf[k - 1] if k else 0
+    # interpolate within the integer bin [k - 0.5, k + 0.5] (|dev| is integer-valued)
+    mad = max(k - 0.5, 0.0) + (half - below) / max(cdf[k] - below, 1) * (1.0 if k else 0.5)
+    return 1.4826 * mad
+
+
+def _search_scale(min_side_px: float) -> int:
+    """Downscaling factor (1, 2 or 4) of the candidate search for tags >= min_side_px."""
     scale = 1
     while scale < 4 and min_side_px / (2 * scale) >= 12.0:
         scale *= 2
-    small = grey
-    if scale > 1:
-        h, w = grey.shape
-        small = cv2.resize(grey, (w // scale, h // scale), interpolation=cv2.INTER_AREA)
-    if threshold is None:
-        binary = cv2.adaptiveThreshold(
-            small, 255, cv2.ADAPTIVE_THRESH_MEAN_C, cv2.THRESH_BINARY_INV, _BLOCK, c_offset
-        )
-    else:
-        _, binary = cv2.threshold(small, threshold * 255.0, 255, cv2.THRESH_BINARY_INV)
+    return scale
+
+
+def _search_image(grey: NDArray[np.uint8], scale: int) -> NDArray[np.uint8]:
+    """Area-downscaled copy of ``grey`` (or itself) for the candidate search."""
+    if scale == 1:
+        return grey
+    h, w = grey.shape
+    return cv2.resize(grey, (w // scale, h // scale), interpolation=cv2.INTER_AREA)
+
+
+def _binarise(
+    small: NDArray[np.uint8], threshold: float | None, c_offset: float | None, sigma: float = 0.0
+) -> tuple[NDArray[np.uint8], float]:
+    """Dark-pixel mask (0/1) of the search image and the adaptive offset used.
+
+    ``c_offset`` None estimates it from the image and the pixel noise ``sigma``:
+    ``max(6, 3.5 sigma, 3 sigma_local)``.
+    Isolated dark pixels and pairs (fewer than two dark 8-neighbours) are cleared: they
+    cannot belong to a closed ring, and they dominate the contour count on texture.
+    """
+    if threshold is not None:
+        _, binary = cv2.threshold(small, threshold * 255.0, 1, cv2.THRESH_BINARY_INV)
+        return binary, 0.0
+    mean = cv2.blur(small, (_BLOCK, _BLOCK), borderType=cv2.BORDER_REPLICATE)
+    if c_offset is None:
+        c_offset = max(_MIN_C, 3.5 * sigma, 3.0 * _local_sigma(small, mean))
+    # dark: at least ceil(C) below the (rounded) mean, as cv2.adaptiveThreshold
+    _, binary = cv2.threshold(
+        cv2.subtract(mean, small), np.ceil(c_offset) - 1, 1, cv2.THRESH_BINARY
+    )
+    count = cv2.boxFilter(binary, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    return cv2.bitwise_and(binary, cv2.compare(count, 3, cv2.CMP_GE)), c_offset
+
+
+def _candidates(
+    binary: NDArray[np.uint8], scale: int, min_side_px: float
+) -> NDArray[np.float64]:
+    """Convex dark quadrilaterals, shape (N, 4, 2), px at full resolution, clockwise."""
     contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
     if not contours:
         return np.empty((0, 4, 2))
@@ -235,26 +285,26 @@ def _sample(grey: NDArray[np.uint8], pts: NDArray[np.float64]) -> NDArray[np.flo
 
 
 def _refine(
-    grey: NDArray[np.uint8], quads: NDArray[np.float64], iterations: int = 4
+    grey: NDArray[np.uint8], quads: NDArray[np.float64], max_ring_passes: int = 4
 ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
     """Sub-pixel outer corners of quads (N, 4, 2); refined quads and a validity mask.
 
-    Iteration 0 locates the outer edge alone, in a window of +-1 cell around the contour
-    polygon. Later iterations sample through the current homography, in tag coordinates,
+    Pass 0 locates the outer edge alone, in a window of +-1 cell around the contour
+    polygon. Later passes sample through the current homography, in tag coordinates,
     and locate both edges of the black ring (outer: dark to bright outward; inner: bright
     to dark). Blur erodes each edge's derivative lobe on the ring side, pushing the two
     estimates apart by the same amount, so their midpoint, the ring centre line, is
-    unbiased; the outer edge is placed half a cell outside it.
+    unbiased; the outer edge is placed half a cell outside it. A quad stops once a ring
+    pass moves no corner by more than ``_CONVERGED`` px (at least two ring passes); each
+    quad's result depends only on its own starting polygon, never on the other quads.
     """
     q = quads.copy()
     ok = np.ones(len(q), dtype=bool)
-    u = np.linspace(-1.0, 1.0, _PROFILE_N)
     move = np.zeros(len(q))
-    for it in range(iterations):
-        if it == 0:
-            p, w = _outer_edge_points(grey, q, u)
-        else:
-            p, w = _ring_edge_points(grey, q, u)
+    active = np.arange(len(q))
+    for it in range(max_ring_passes + 1):
+        qa = q[active]
+        p, w = (_outer_edge_points if it == 0 else _ring_edge_points)(grey, qa)
         w = w * (w > 0.3 * np.median(w, axis=2, keepdims=True))
         normal, dist = _fit_lines(p, w)
         # drop outliers (occlusion, clutter) and refit
@@ -263,12 +313,19 @@ def _refine(
         w = w * (resid <= np.maximum(3.0 * 1.4826 * mad, 0.3))
         normal, dist = _fit_lines(p, w)
         new = _intersect(normal, dist)
-        cell = _side_lengths(q).min(1) / TAG_CELLS
+        cell = _side_lengths(qa).min(1) / TAG_CELLS
         good = np.isfinite(new).all((1, 2)) & (w > 0).sum(2).min(1).astype(bool)
-        move = np.where(good, np.linalg.norm(new - q, axis=2).max(1), np.inf)
-        good &= move < 1.5 * cell + 1.0
-        ok &= good
-        q = np.where(good[:, None, None], new, q)
+        step = np.where(good, np.linalg.norm(new - qa, axis=2).max(1), np.inf)
+        good &= step < 1.5 * cell + 1.0
+        ok[active] &= good
+        q[active] = np.where(good[:, None, None], new, qa)
+        move[active] = step
+        if it >= 2:
+            active = active[(step >= _CONVERGED) & good]
+        else:
+            active = active[good]
+        if active.size == 0:
+            break
     # a true tag converges; a quad locked onto other structure keeps drifting
     ok &= move < np.maximum(0.15, 0.02 * _side_lengths(q).min(1) / TAG_CELLS)
     return q, ok
@@ -276,14 +333,14 @@ def _refine(
 
 def _side_lengths(quads: NDArray[np.float64]) -> NDArray[np.float64]:
     """Side lengths (N, 4) of quads (N, 4, 2); side k joins corners k and k+1."""
-    return np.linalg.norm(np.roll(quads, -1, axis=1) - quads, axis=2)
+    return np.linalg.norm(quads[:, _NEXT] - quads, axis=2)
 
 
 def _outer_edge_points(
-    grey: NDArray[np.uint8], q: NDArray[np.float64], u: NDArray[np.float64]
+    grey: NDArray[np.uint8], q: NDArray[np.float64], u: NDArray[np.float64] = _PROFILE_U
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Outer-edge points (N, 4, K, 2) and weights (N, 4, K), searched along image normals."""
-    a, b = q, np.roll(q, -1, axis=1)
+    a, b = q, q[:, _NEXT]
     length = np.linalg.norm(b - a, axis=2, keepdims=True)  # (N, 4, 1)
     d = (b - a) / np.maximum(length, 1e-9)
     n = np.stack([d[..., 1], -d[..., 0]], axis=-1)  # outward for clockwise quads
@@ -303,7 +360,7 @@ _SIDE_OUT = np.array([[0.0, -1.0], [1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
 
 
 def _ring_edge_points(
-    grey: NDArray[np.uint8], q: NDArray[np.float64], u: NDArray[np.float64]
+    grey: NDArray[np.uint8], q: NDArray[np.float64], u: NDArray[np.float64] = _PROFILE_U
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Outer-edge points (N, 4, K, 2) and weights (N, 4, K) from the black-ring centre line."""
     hom = _homographies(q)
@@ -332,17 +389,9 @@ def _ring_edge_points(
 def _apply(hom: NDArray[np.float64], pts: NDArray[np.float64]) -> NDArray[np.float64]:
     """Apply homographies (N, 3, 3) to points (N, ..., 2) in cell coordinates."""
     flat = pts.reshape(pts.shape[0], -1, 2)
-    x, y = flat[..., 0], flat[..., 1]
-    h = hom[:, :, :, None]  # (N, 3, 3, 1)
-    den = h[:, 2, 0] * x + h[:, 2, 1] * y + h[:, 2, 2]
-    out = np.stack(
-        [
-            (h[:, 0, 0] * x + h[:, 0, 1] * y + h[:, 0, 2]) / den,
-            (h[:, 1, 0] * x + h[:, 1, 1] * y + h[:, 1, 2]) / den,
-        ],
-        axis=-1,
-    )
-    return out.reshape(pts.shape)
+    out = flat @ hom[:, :2, :2].transpose(0, 2, 1) + hom[:, None, :2, 2]
+    den = flat @ hom[:, 2, :2, None] + hom[:, None, 2, 2:]
+    return (out / den).reshape(pts.shape)
 
 
 def _fit_lines(
@@ -362,7 +411,7 @@ def _fit_lines(
 
 def _intersect(normal: NDArray[np.float64], dist: NDArray[np.float64]) -> NDArray[np.float64]:
     """Corner k = intersection of side k-1 and side k lines, shape (N, 4, 2)."""
-    n1, d1 = np.roll(normal, 1, axis=1), np.roll(dist, 1, axis=1)
+    n1, d1 = normal[:, _PREV], dist[:, _PREV]
     det = n1[..., 0] * normal[..., 1] - n1[..., 1] * normal[..., 0]
     with np.errstate(divide="ignore", invalid="ignore"):
         x = (d1 * normal[..., 1] - dist * n1[..., 1]) / det
@@ -433,6 +482,15 @@ def detect(
     list of Detection
         One per tag, sorted by ID.
     """
+    codebook = _check_options(codebook, threshold, min_side_px, max_errors)
+    grey = to_grey(image)
+    return _detect_grey(grey, codebook, threshold, float(min_side_px), max_errors, refine)[0]
+
+
+def _check_options(
+    codebook: Codebook | str, threshold: float | None, min_side_px: float, max_errors: int | None
+) -> Codebook:
+    """Validate the options of :func:`detect`; the codebook object."""
     if isinstance(codebook, str):
         codebook = Codebook.named(codebook)
     if threshold is not None and not 0.0 < threshold < 1.0:
@@ -441,22 +499,54 @@ def detect(
         raise ConfigError(f"min_side_px must be positive, got {min_side_px}")
     if max_errors is not None and max_errors < 0:
         raise ConfigError(f"max_errors must be >= 0, got {max_errors}")
-    grey = to_grey(image)
-    if min(grey.shape) < 8:
-        return []
-    sigma = _noise_sigma(grey)
-    quads = _candidates(grey, threshold, float(min_side_px), max(_MIN_C, 3.5 * sigma))
+    return codebook
+
+
+@dataclass(frozen=True)
+class _Levels:
+    """Frame-wide levels of one search, reused for windows of later frames.
+
+    Attributes
+    ----------
+    sigma : float
+        Pixel noise, grey levels (:func:`_noise_sigma`).
+    c_offset : float
+        Adaptive-threshold offset of the candidate search, grey levels.
+    """
+
+    sigma: float
+    c_offset: float
+
+
+def _detect_grey(
+    grey: NDArray[np.uint8],
+    codebook: Codebook,
+    threshold: float | None,
+    min_side_px: float,
+    max_errors: int | None,
+    refine: bool,
+    levels: _Levels | None = None,
+) -> tuple[list[Detection], _Levels]:
+    """Detections in a grey frame or window; levels estimated here unless given."""
+    scale = _search_scale(min_side_px)
+    if min(grey.shape) < max(8, 2 * scale):
+        return [], levels or _Levels(0.0, _MIN_C)
+    sigma = _noise_sigma(grey) if levels is None else levels.sigma
+    binary, c_offset = _binarise(
+        _search_image(grey, scale), threshold, None if levels is None else levels.c_offset, sigma
+    )
+    levels = _Levels(sigma, c_offset)
+    quads = _candidates(binary, scale, min_side_px)
     if len(quads) == 0:
-        return []
+        return [], levels
     quads = quads[_plausible(grey, quads)]
     if refine and len(quads):
         quads, ok = _refine(grey, quads)
         quads = quads[ok]
-    sides = np.linalg.norm(quads - np.roll(quads, -1, axis=1), axis=2)
-    quads = quads[sides.min(1) >= min_side_px]
+    quads = quads[_side_lengths(quads).min(1) >= min_side_px]
     if len(quads) == 0:
-        return []
-    return _decode(grey, quads, codebook, max_errors, sigma)
+        return [], levels
+    return _decode(grey, quads, codebook, max_errors, sigma), levels
 
 
 def _decode(

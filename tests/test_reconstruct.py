@@ -1,0 +1,100 @@
+"""Triangulation and 6-DoF tag poses against exact studio geometry."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from gaptrack.errors import GeometryError
+from gaptrack.geometry import Camera, euler_to_matrix, matrix_to_euler
+from gaptrack.reconstruct import estimate_tag_pose, triangulate
+from gaptrack.synth.presets import ANIMAL
+from gaptrack.tags.codebook import TAG_CORNERS
+
+CAMERAS = {c.name: c for c in ANIMAL.cameras()}
+SIZE = ANIMAL.body.tag_size_m
+
+
+def _tag(yaw=0.2, pitch=0.3, roll=-0.1, p=(0.01, -0.005, 0.012)):
+    R = euler_to_matrix(yaw, pitch, roll)
+    p = np.asarray(p, dtype=float)
+    return R, p, p + SIZE * TAG_CORNERS @ R.T
+
+
+def test_triangulation_is_exact_and_marks_unseen_points():
+    cams = list(CAMERAS.values())
+    pts = np.random.default_rng(0).uniform(-0.03, 0.03, (20, 3))
+    uv = np.stack([c.project(pts) for c in cams])
+    np.testing.assert_allclose(triangulate(cams, uv), pts, atol=1e-9)
+    uv[1:, 0] = np.nan  # point 0 seen by one camera only
+    uv[0, 1] = np.nan  # point 1 still seen by two
+    out = triangulate(cams, uv)
+    assert np.isnan(out[0]).all()
+    np.testing.assert_allclose(out[1:], pts[1:], atol=1e-9)
+    with pytest.raises(GeometryError):
+        triangulate(cams, uv[:2])
+
+
+def test_noise_free_pose_is_exact():
+    R, p, world = _tag()
+    obs = {n: c.project(world) for n, c in CAMERAS.items()}
+    pose = estimate_tag_pose(CAMERAS, obs, SIZE)
+    np.testing.assert_allclose(pose.R, R, atol=1e-8)
+    np.testing.assert_allclose(pose.p, p, atol=1e-10)
+    assert pose.n_cameras == 3 and not pose.single_camera
+    assert pose.reproj_rms_px < 1e-6
+
+
+def test_uncertainty_matches_the_scatter_of_errors():
+    """The covariance-based s.d. agrees with the empirical error s.d. within 25 %."""
+    rng = np.random.default_rng(1)
+    R, p, world = _tag()
+    errors, reported = [], []
+    for _ in range(150):
+        obs = {n: CAMERAS[n].project(world) + rng.normal(0, 0.2, (4, 2))
+               for n in ("dorsal1", "dorsal2")}
+        pose = estimate_tag_pose(CAMERAS, obs, SIZE, corner_sigma_px=0.05)
+        angles = np.array(pose.euler) - np.array(matrix_to_euler(R))
+        errors.append(np.r_[pose.p - p, angles])
+        reported.append(np.r_[pose.sd_position_m, pose.sd_angles_rad])
+    ratio = np.std(errors, axis=0) / np.mean(reported, axis=0)
+    assert np.all((ratio > 0.75) & (ratio < 1.25)), ratio
+
+
+def test_single_camera_falls_back_to_pnp_and_says_so():
+    rng = np.random.default_rng(2)
+    R, p, world = _tag()
+    obs = {"dorsal1": CAMERAS["dorsal1"].project(world) + rng.normal(0, 0.05, (4, 2))}
+    pose = estimate_tag_pose(CAMERAS, obs, SIZE)
+    assert pose.single_camera and pose.n_cameras == 1
+    assert np.linalg.norm(pose.p - p) < 5 * np.linalg.norm(pose.sd_position_m)
+    # depth along the viewing ray is the least certain direction
+    assert pose.sd_position_m[2] > pose.sd_position_m[:2].max()
+
+
+def test_bad_inputs():
+    _, _, world = _tag()
+    with pytest.raises(GeometryError, match="no calibration"):
+        estimate_tag_pose(CAMERAS, {"nope": CAMERAS["dorsal1"].project(world)}, SIZE)
+    with pytest.raises(GeometryError):
+        estimate_tag_pose(CAMERAS, {}, SIZE)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.floats(-3, 3), st.floats(-1.2, 1.2), st.floats(-3, 3),
+       st.tuples(*[st.floats(-1, 1)] * 3))
+def test_pose_survives_a_change_of_world_frame(yaw, pitch, roll, shift):
+    """Moving the cameras and the tag by the same rigid motion moves the pose with them."""
+    M = euler_to_matrix(yaw, pitch, roll)
+    d = np.asarray(shift)
+    R, p, world = _tag()
+    moved = {}
+    for n, c in CAMERAS.items():
+        # X_cam = R_c X + t_c = R_c M^T (X' - d) + t_c for X' = M X + d
+        moved[n] = Camera(n, c.K, c.dist, c.R @ M.T, c.t - c.R @ M.T @ d, c.width, c.height)
+    obs = {n: c.project(world) for n, c in CAMERAS.items()}
+    pose = estimate_tag_pose(moved, obs, SIZE)
+    np.testing.assert_allclose(pose.R, M @ R, atol=1e-7)
+    np.testing.assert_allclose(pose.p, M @ p + d, atol=1e-8)

@@ -1,0 +1,50 @@
+"""Tests of video tag tracking (gaptrack.tags.track)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gaptrack.errors import ConfigError
+from gaptrack.io.media import iter_frames
+from gaptrack.synth.presets import ANIMAL
+from gaptrack.synth.studio import RenderSettings, render_trial
+from gaptrack.synth.trial import TrialSpec
+from gaptrack.tags.detect import detect
+from gaptrack.tags.track import track
+
+
+@pytest.fixture(scope="module")
+def trial_frames(tmp_path_factory) -> list[np.ndarray]:
+    """24 frames of a studio animal trial (one dorsal camera), read back from its video."""
+    out = tmp_path_factory.mktemp("trial")
+    camera = ANIMAL.cameras()[0]
+    spec = TrialSpec(gap_length_m=0.025, speed_m_s=ANIMAL.speed_m_s, n_frames=24)
+    render_trial(ANIMAL, spec, out, "t", [camera], RenderSettings(supersample=2), force=True)
+    return [frame for _, frame in iter_frames(out / f"{camera.name}.mp4")]
+
+
+def test_track_matches_full_frame_detection(trial_frames):
+    full = [detect(f) for f in trial_frames]
+    tracked = list(track(trial_frames, redetect_every=10))
+    assert len(tracked) == len(trial_frames)
+    assert all(dets for dets in full)  # the tag is seen in every frame
+    for a, b in zip(full, tracked, strict=True):
+        assert [d.tag_id for d in b] == [d.tag_id for d in a] == [ANIMAL.body.tag_id]
+        for da, db in zip(a, b, strict=True):
+            np.testing.assert_allclose(db.corners, da.corners, atol=0.01)
+
+
+def test_track_recovers_a_lost_tag_and_accepts_any_iterable(trial_frames):
+    blank = np.full_like(trial_frames[0], 128)
+    frames = [*trial_frames[:3], blank, *trial_frames[3:6]]
+    out = list(track(iter(frames), redetect_every=100))
+    assert [len(d) for d in out] == [1, 1, 1, 0, 1, 1, 1]
+    np.testing.assert_allclose(out[4][0].corners, detect(frames[4])[0].corners, atol=0.01)
+
+
+@pytest.mark.parametrize("kwargs", [{"redetect_every": 0}, {"redetect_every": 2.5},
+                                    {"window_scale": 0.0}, {"min_side_px": -1}])
+def test_bad_options_raise_before_reading(kwargs):
+    with pytest.raises(ConfigError):
+        track([], **kwargs)
