@@ -65,7 +65,7 @@ def test_uncertainty_matches_the_scatter_of_errors():
 
 def test_single_camera_falls_back_to_pnp_and_says_so():
     rng = np.random.default_rng(2)
-    R, p, world = _tag()
+    _, p, world = _tag()
     obs = {"dorsal1": CAMERAS["dorsal1"].project(world) + rng.normal(0, 0.05, (4, 2))}
     pose = estimate_tag_pose(CAMERAS, obs, SIZE)
     assert pose.single_camera and pose.n_cameras == 1

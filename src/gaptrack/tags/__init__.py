@@ -18,9 +18,9 @@ __all__ = [
     "Decoded",
     "Detection",
     "code_list",
+    "detect",
     "encode",
     "printed_code",
-    "detect",
     "tag_image",
     "track",
 ]
