@@ -220,3 +220,154 @@ def simulate(
     with bar:
         simulate_session(studio, trials, output, settings=settings, force=force, progress=update)
     typer.echo(f"wrote {studio.name} session ({len(trials)} trial(s)) to {output}")
+
+
+def _image_sizes(text: str | None, n: int) -> list[tuple[int, int]] | None:
+    """Parse ``WxH`` (for every camera) or ``W1xH1,W2xH2,...``."""
+    if text is None:
+        return None
+    try:
+        sizes = [tuple(int(v) for v in part.lower().split("x")) for part in text.split(",")]
+    except ValueError:
+        sizes = []
+    if not sizes or any(len(s) != 2 or min(s) <= 0 for s in sizes):
+        raise typer.BadParameter(f"image size {text!r} must look like 2560x1600")
+    if len(sizes) == 1:
+        sizes = sizes * n
+    if len(sizes) != n:
+        raise typer.BadParameter(f"{len(sizes)} image sizes for {n} cameras")
+    return sizes  # type: ignore[return-value]
+
+
+def _print_report(cals) -> None:
+    for c in cals:
+        centre = ", ".join(f"{v:.4f}" for v in c.camera.centre)
+        worst = "; ".join(f"{lab} {r:.2f} px" for lab, r in c.worst_points())
+        typer.echo(f"{c.camera.name}: RMSE {c.rmse_px:.3f} px over {c.n_points} points "
+                   f"({len(c.outliers)} flagged), cond {c.condition_number:.3g}, "
+                   f"centre ({centre}) m, f {c.camera.K[0, 0]:.1f} px; worst: {worst}")
+
+
+@app.command()
+@reports_errors
+def calibrate(
+    inputs: Annotated[
+        list[Path] | None,
+        typer.Argument(help="One image or short video per camera (camera = file stem)."),
+    ] = None,
+    object_: Annotated[
+        str, typer.Option("--object", help="Lego grid .toml, x,y,z .csv, or a shipped name.")
+    ] = "lego-grid-animal",
+    output: Annotated[Path, typer.Option("-o", "--output", help="calibration.parquet")] = Path(
+        "calibration.parquet"),
+    points: Annotated[
+        Path | None, typer.Option(help="Digitised image points (camN_X, camN_Y columns).")
+    ] = None,
+    profiles: Annotated[
+        Path | None, typer.Option(help="DLTdv camera profiles to undistort the points.")
+    ] = None,
+    estimate_distortion: Annotated[
+        bool, typer.Option(help="Estimate lens distortion (default for images).")
+    ] = True,
+    distortion: Annotated[
+        str | None, typer.Option(help="Terms to estimate, e.g. k1,k2,p1,p2 (images) or all.")
+    ] = None,
+    image_size: Annotated[
+        str | None, typer.Option(help="WxH for digitised points without profiles.")
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the report as JSON.")] = False,
+    force: Annotated[bool, typer.Option("--force", help="Overwrite the output.")] = False,
+) -> None:
+    """Calibrate every camera (DLT + lens distortion) from grid images or digitised points."""
+    import json
+
+    from gaptrack.calibration import calibrate as cal
+    from gaptrack.calibration import load_object
+    from gaptrack.calibration.dlt import DISTORTION_TERMS
+    from gaptrack.calibration.formats import read_calibration_points, read_profiles
+    from gaptrack.io.atomic import check_writable
+
+    check_writable(output, force=force)
+    terms = None if distortion is None else tuple(
+        DISTORTION_TERMS if distortion == "all" else distortion.split(","))
+    if points is not None:
+        if inputs:
+            raise typer.BadParameter("give images or --points, not both")
+        xyz, uv = read_calibration_points(object_, points)
+        profs = read_profiles(profiles, n_cameras=uv.shape[1]) if profiles else None
+        cals = cal.calibrate_points(
+            xyz, uv, profiles=profs, image_sizes=_image_sizes(image_size, uv.shape[1]),
+            estimate_distortion=estimate_distortion and profs is None)
+    else:
+        if not inputs:
+            raise typer.BadParameter("give one image or video per camera, or --points")
+        kwargs = {} if terms is None else {"distortion_terms": terms}
+        cals = cal.calibrate_images(load_object(object_), {p.stem: p for p in inputs},
+                                    estimate_distortion=estimate_distortion, **kwargs)
+    cal.write_calibration(cals, output, force=force)
+    if as_json:
+        typer.echo(json.dumps(cal.report(cals)))
+    else:
+        _print_report(cals)
+        typer.echo(f"wrote {output}")
+
+
+dlt_app = typer.Typer(help="Exchange DLT coefficients with DLTdv, easyWand and Argus.",
+                      no_args_is_help=True)
+app.add_typer(dlt_app, name="dlt")
+_CONVENTION_HELP = "dltdv (DLTdv 5-7, easyWand: lower-left origin), dltdv8 or argus."
+
+
+@dlt_app.command("export")
+@reports_errors
+def dlt_export(
+    calibration: Annotated[Path, typer.Argument(help="calibration.parquet")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="NAME_dltCoefs.csv")],
+    convention: Annotated[str, typer.Option("--format", help=_CONVENTION_HELP)] = "dltdv",
+    profiles: Annotated[
+        Path | None, typer.Option(help="Also write a DLTdv profile file (lens distortion).")
+    ] = None,
+    force: Annotated[bool, typer.Option("--force", help="Overwrite the outputs.")] = False,
+) -> None:
+    """Write a calibration's 11 DLT coefficients per camera for DLTdv/easyWand/Argus."""
+    from gaptrack.calibration.calibrate import export_dlt, read_calibration
+    from gaptrack.io.atomic import check_writable
+
+    check_writable(output, force=force)
+    if profiles is not None:
+        check_writable(profiles, force=force)
+    cameras = read_calibration(calibration)
+    export_dlt(cameras, output, convention=_convention(convention), profiles_path=profiles)
+    typer.echo(f"wrote {len(cameras)} cameras to {output}")
+
+
+@dlt_app.command("import")
+@reports_errors
+def dlt_import(
+    coefficients: Annotated[Path, typer.Argument(help="*_dltCoefs.csv (11 rows x cameras)")],
+    image_size: Annotated[str, typer.Option(help="WxH, or W1xH1,W2xH2,... per camera.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="calibration.parquet")],
+    convention: Annotated[str, typer.Option("--format", help=_CONVENTION_HELP)] = "dltdv",
+    names: Annotated[str | None, typer.Option(help="Camera names, comma-separated.")] = None,
+    profiles: Annotated[Path | None, typer.Option(help="DLTdv profiles (distortion).")] = None,
+    force: Annotated[bool, typer.Option("--force", help="Overwrite the output.")] = False,
+) -> None:
+    """Turn DLTdv/easyWand/Argus coefficients into a gaptrack calibration table."""
+    from gaptrack.calibration.calibrate import import_dlt, write_calibration
+    from gaptrack.calibration.formats import read_dlt_coefs, read_profiles
+    from gaptrack.io.atomic import check_writable
+
+    check_writable(output, force=force)
+    n = read_dlt_coefs(coefficients).shape[1]
+    cals = import_dlt(coefficients, image_sizes=_image_sizes(image_size, n),
+                      names=names.split(",") if names else None,
+                      convention=_convention(convention),
+                      profiles=read_profiles(profiles, n_cameras=n) if profiles else None)
+    write_calibration(cals, output, force=force)
+    typer.echo(f"wrote {len(cals)} cameras to {output}")
+
+
+def _convention(name: str) -> str:
+    if name not in ("dltdv", "dltdv8", "argus"):
+        raise typer.BadParameter(f"unknown format {name!r}: {_CONVENTION_HELP}")
+    return name

@@ -347,8 +347,11 @@ class Refinement:
     condition_number: float
 
 
-def _camera_from_params(x: NDArray[np.float64], skew: bool, dist: NDArray[np.float64] | None,
-                        name: str, width: int, height: int) -> Camera:
+DISTORTION_TERMS = ("k1", "k2", "p1", "p2", "k3")
+
+
+def _camera_from_params(x: NDArray[np.float64], skew: bool, dist: NDArray[np.float64],
+                        free: NDArray[np.bool_], name: str, width: int, height: int) -> Camera:
     fx, fy, cx, cy = x[:4]
     i = 4
     s = 0.0
@@ -356,7 +359,8 @@ def _camera_from_params(x: NDArray[np.float64], skew: bool, dist: NDArray[np.flo
         s, i = x[4], 5
     R = Rotation.from_rotvec(x[i : i + 3]).as_matrix()
     t = x[i + 3 : i + 6]
-    d = x[i + 6 : i + 11] if dist is None else dist
+    d = dist.copy()
+    d[free] = x[i + 6 :]
     K = np.array([[fx, s, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
     return Camera(name, K, d, R, t, width, height)
 
@@ -383,6 +387,7 @@ def refine(
     loss_scale_px: float = 1.0,
     outlier_min_px: float = 1.0,
     outlier_sigmas: float = 5.0,
+    distortion_terms: Sequence[str] = DISTORTION_TERMS,
     name: str = "camera",
 ) -> Refinement:
     """Refine a DLT into a :class:`Camera` (OpenCV model) by minimising reprojection error.
@@ -419,6 +424,10 @@ def refine(
         Distortion to keep (or start from) when fixed.
     skew : bool
         Also fit the skew ``K[0, 1]``.
+    distortion_terms : sequence of str
+        Which of ``k1, k2, p1, p2, k3`` to estimate with ``estimate_distortion`` (the
+        others stay at ``dist``). Leave ``k3`` out when the points do not reach the image
+        corners: it is then poorly constrained and extrapolates wildly.
 
     Returns
     -------
@@ -435,7 +444,12 @@ def refine(
         raise GeometryError(f"object_points has {len(xyz_all)} rows but image_points has "
                             f"{len(uv_all)}")
     finite = np.isfinite(xyz_all).all(axis=1) & np.isfinite(uv_all).all(axis=1)
-    n_params = 4 + int(skew) + 6 + 5 * int(estimate_distortion)
+    unknown = set(distortion_terms) - set(DISTORTION_TERMS)
+    if unknown:
+        raise GeometryError(f"unknown distortion term(s) {', '.join(sorted(unknown))}; "
+                            f"choose from {', '.join(DISTORTION_TERMS)}")
+    free = np.array([estimate_distortion and k in distortion_terms for k in DISTORTION_TERMS])
+    n_params = 4 + int(skew) + 6 + int(free.sum())
     n = int(finite.sum())
     if n < MIN_POINTS or 2 * n <= n_params:
         raise GeometryError(f"refining {n_params} camera parameters needs more than "
@@ -447,12 +461,10 @@ def refine(
     K = start.K
     x0 = [K[0, 0], K[1, 1], K[0, 2], K[1, 2]] + ([K[0, 1]] if skew else [])
     x0 += [*Rotation.from_matrix(start.R).as_rotvec(), *start.t]
-    if estimate_distortion:
-        x0 += list(dist0)
-    fixed = None if estimate_distortion else dist0
+    x0 += list(dist0[free])
 
     def project(x: NDArray[np.float64], rows: NDArray[np.bool_]) -> NDArray[np.float64]:
-        cam = _camera_from_params(x, skew, fixed, name, width, height)
+        cam = _camera_from_params(x, skew, dist0, free, name, width, height)
         return cam.project(xyz_all[rows]) - uv_all[rows]
 
     def solve(rows: NDArray[np.bool_], x_start: NDArray[np.float64], loss_name: str):
@@ -495,7 +507,7 @@ def refine(
         bad = finite & ~rows
     else:
         bad = _flag(standardised(res, rows), outlier_min_px, outlier_sigmas)
-    camera = _camera_from_params(res.x, skew, fixed, name, width, height)
+    camera = _camera_from_params(res.x, skew, dist0, free, name, width, height)
     residuals = np.full_like(uv_all, np.nan)
     residuals[finite] = camera.project(xyz_all[finite]) - uv_all[finite]
     return Refinement(camera, residuals, rmse_px(residuals[rows]), int(rows.sum()),

@@ -243,15 +243,22 @@ class CameraProfile:
     @classmethod
     def from_camera(cls, camera: Camera, number: int,
                     convention: Convention = "dltdv") -> CameraProfile:
-        """The profile row of a camera (one focal length, no skew), ``AR`` = 1."""
+        """The profile row of a camera, ``AR`` = 1.
+
+        A profile has one focal length and no skew. DLTdv uses it only to normalise the
+        distortion (the DLT coefficients carry the projection), so ``f = (fx + fy) / 2``
+        is written when fx and fy agree to 0.1 % (the distortion then moves by far less
+        than 0.001 px); larger differences or a skew are refused.
+        """
         K = camera.K
-        if abs(K[0, 1]) > 1e-9 * K[0, 0] or abs(K[0, 0] - K[1, 1]) > 1e-9 * K[0, 0]:
+        if abs(K[0, 1]) > 1e-6 * K[0, 0] or abs(K[0, 0] - K[1, 1]) > 1e-3 * K[0, 0]:
             raise GeometryError(f"camera {camera.name!r}: profiles have one focal length and "
-                                "no skew, but K has fx != fy or skew")
+                                "no skew, but K has fx != fy (by more than 0.1 %) or skew")
         cx, cy = from_gaptrack_pixels(K[:2, 2], camera.height, convention)
         k1, k2, p1, p2, k3 = camera.dist
         t1 = -p1 if _CONVENTIONS[convention][1] else p1
-        return cls(number, float(K[0, 0]), camera.width, camera.height, float(cx), float(cy),
+        f = (K[0, 0] + K[1, 1]) / 2
+        return cls(number, float(f), camera.width, camera.height, float(cx), float(cy),
                    1.0, float(k1), float(k2), float(t1), float(p2), float(k3))
 
 

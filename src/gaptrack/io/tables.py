@@ -109,6 +109,19 @@ tz float64 m | world-to-camera translation t[2]
 
 CAMERAS = TableSchema("cameras", "camera", _cols(_CAMERA_COLS))
 
+CALIBRATION = TableSchema("calibration", "calibrated camera", _cols(_CAMERA_COLS + "\n".join(
+    f"L{k} float64 - | DLT coefficient L{k} (gaptrack pixels: top-left origin)"
+    for k in range(1, 12)) + """
+centre_x_m float64 m | camera centre x (calibration frame)
+centre_y_m float64 m | camera centre y
+centre_z_m float64 m | camera centre z
+n_points int64 - | points in the final fit
+n_outliers int64 - | points flagged as misclicked or misdetected and left out
+rmse_px float64 px | RMS reprojection error over both coordinates (DLTdv/easyWand definition)
+condition_number float64 - | condition number of the normalised linear DLT system
+source string - | images (tagged object) or points (digitised)
+"""))
+
 DETECTIONS = TableSchema("detections", "tag detected in one frame of one camera", _cols(
     """
 source string - | image or video file the frame came from
@@ -187,7 +200,7 @@ visible bool - | all corners inside the image, printed face toward the camera, n
 """))
 
 TABLES: dict[str, TableSchema] = {
-    s.name: s for s in (CAMERAS, DETECTIONS, TRUTH_TRIAL, TRUTH_BODY, TRUTH_TAGS, TRUTH_CORNERS)
+    s.name: s for s in (CAMERAS, CALIBRATION, DETECTIONS, TRUTH_TRIAL, TRUTH_BODY, TRUTH_TAGS, TRUTH_CORNERS)
 }
 
 

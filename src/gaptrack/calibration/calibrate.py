@@ -1,0 +1,326 @@
+"""Calibrating every camera: from images of a tagged object, or from digitised points.
+
+From images (the paper's Lego grid): each camera's image (or the per-pixel median of the
+first frames of a short video, which removes noise and passers-by) is searched for the
+object's tags, decoding against the object's own IDs; each tag's four outer corners are
+matched by ID to their 3-D positions. A linear DLT (Hartley-normalised) starts a
+nonlinear refinement of the full camera model with lens distortion and robust outlier
+flagging (:func:`gaptrack.calibration.dlt.refine`).
+
+From digitised points (DLTcal/easyWand layout): with DLTdv camera profiles the points
+are undistorted as DLTdv does it and an 11-coefficient DLT is fitted, exactly as DLTdv
+and easyWand do; with ``estimate_distortion`` the distortion is estimated from the same
+points instead.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from numpy.typing import NDArray
+
+from gaptrack.calibration.dlt import (
+    DISTORTION_TERMS,
+    MIN_POINTS,
+    camera_from_dlt,
+    dlt_from_camera,
+    fit_dlt,
+    refine,
+)
+from gaptrack.calibration.formats import (
+    CameraProfile,
+    Convention,
+    coefs_from_gaptrack,
+    coefs_to_gaptrack,
+    read_dlt_coefs,
+    to_gaptrack_pixels,
+    write_dlt_coefs,
+    write_profiles,
+)
+from gaptrack.calibration.objects import CalibrationObject
+from gaptrack.errors import GeometryError, InputError
+from gaptrack.geometry.camera import Camera
+from gaptrack.io.atomic import write_atomic
+from gaptrack.io.cameras import cameras_from_frame, cameras_to_frame
+from gaptrack.io.media import is_image, iter_frames, read_image, to_grey
+from gaptrack.io.tables import CALIBRATION, read_table, write_table
+from gaptrack.tags.codebook import Codebook
+from gaptrack.tags.detect import detect
+
+MEDIAN_FRAMES = 15
+"""Frames of a calibration video whose per-pixel median is searched for tags."""
+
+GRID_DISTORTION = ("k1", "k2", "p1", "p2")
+"""Terms estimated from object images by default: a grid rarely reaches the image
+corners, where ``k3`` would be constrained."""
+
+
+@dataclass(frozen=True)
+class CameraCalibration:
+    """The calibration of one camera.
+
+    Attributes
+    ----------
+    camera : Camera
+        Full model (gaptrack pixel convention), distortion included.
+    coefs : ndarray, shape (11,)
+        DLT coefficients of the distortion-free part (gaptrack pixels).
+    labels : list of str
+        One label per calibration point (object labels, e.g. ``"13102:0"``).
+    residuals_px : ndarray, shape (N, 2)
+        Projected minus observed pixels per point.
+    rmse_px : float
+        RMS over both coordinates of the points in the fit (as DLTdv/easyWand report it).
+    n_points : int
+    outliers : ndarray of int
+        Indices of points flagged as misclicked or misdetected (left out of the fit).
+    condition_number : float
+        Of the normalised linear DLT system.
+    source : str
+        ``images`` or ``points``.
+    """
+
+    camera: Camera
+    coefs: NDArray[np.float64]
+    labels: list[str]
+    residuals_px: NDArray[np.float64]
+    rmse_px: float
+    n_points: int
+    outliers: NDArray[np.int64]
+    condition_number: float
+    source: str
+
+    def worst_points(self, k: int = 3) -> list[tuple[str, float]]:
+        """The ``k`` points with the largest residual: (label, residual length px)."""
+        err = np.linalg.norm(self.residuals_px, axis=1)
+        order = np.argsort(np.where(np.isfinite(err), -err, np.inf))[:k]
+        return [(self.labels[i], float(err[i])) for i in order if np.isfinite(err[i])]
+
+
+def calibrate_camera(name: str, xyz: NDArray, uv: NDArray, *, width: int, height: int,
+                     estimate_distortion: bool, labels: Sequence[str] | None = None,
+                     distortion_terms: Sequence[str] = DISTORTION_TERMS,
+                     source: str = "points") -> CameraCalibration:
+    """Linear DLT then robust nonlinear refinement of one camera.
+
+    Parameters
+    ----------
+    xyz : ndarray, shape (N, 3)
+        Object points (m); NaN rows are ignored.
+    uv : ndarray, shape (N, 2)
+        Observed pixels; NaN where unseen. At least 6 finite, non-coplanar pairs.
+    """
+    labels = list(labels) if labels is not None else [str(i) for i in range(len(xyz))]
+    fit = fit_dlt(xyz, uv)
+    result = refine(fit, xyz, uv, width=width, height=height,
+                    estimate_distortion=estimate_distortion, robust=True,
+                    distortion_terms=distortion_terms, name=name)
+    return CameraCalibration(result.camera, dlt_from_camera(result.camera), labels,
+                             result.residuals_px, result.rmse_px, result.n_points,
+                             result.outliers, result.condition_number, source)
+
+
+def calibrate_points(xyz: NDArray, uv: NDArray, *, names: Sequence[str] | None = None,
+                     profiles: Sequence[CameraProfile] | None = None,
+                     image_sizes: Sequence[tuple[int, int]] | None = None,
+                     estimate_distortion: bool = False) -> list[CameraCalibration]:
+    """Calibrate from digitised points in the DLTcal/easyWand layout.
+
+    Parameters
+    ----------
+    xyz : ndarray, shape (N, 3)
+        Object points (m), NaN rows allowed.
+    uv : ndarray, shape (N, C, 2)
+        Image points in the **DLTdv pixel convention** (lower-left origin, pixel centres
+        at 1), NaN where unseen, as read by ``formats.read_image_points``.
+    names : sequence of str, optional
+        Camera names (default ``cam1`` ...).
+    profiles : sequence of CameraProfile, optional
+        DLTdv profiles: points are undistorted with them and a plain 11-coefficient DLT
+        is fitted (DLTdv/easyWand's procedure); the camera keeps the profile's distortion.
+    image_sizes : sequence of (width, height), optional
+        Needed when there are no profiles.
+    estimate_distortion : bool
+        Without profiles: estimate (k1, k2, p1, p2, k3) from the points.
+    """
+    n_cams = uv.shape[1]
+    names = list(names) if names is not None else [f"cam{c + 1}" for c in range(n_cams)]
+    if len(names) != n_cams:
+        raise InputError(f"{len(names)} camera names for {n_cams} cameras in the points")
+    if profiles is not None and len(profiles) != n_cams:
+        raise InputError(f"{len(profiles)} camera profiles for {n_cams} cameras in the points")
+    if profiles is None and (image_sizes is None or len(image_sizes) != n_cams):
+        raise InputError("image sizes are needed without camera profiles",
+                         hint="pass --profiles camera_profiles.txt or --image-size WxH")
+    out = []
+    for c, name in enumerate(names):
+        if profiles is not None:
+            prof = profiles[c]
+            width, height = prof.width, prof.height
+            points = to_gaptrack_pixels(prof.undistort(uv[:, c]), height, "dltdv")
+            fit = fit_dlt(xyz, points)
+            pinhole = camera_from_dlt(fit.coefs, name=name, width=width, height=height,
+                                      points=xyz[fit.used])
+            _, dist = prof.intrinsics("dltdv")
+            camera = Camera(name, pinhole.K, dist, pinhole.R, pinhole.t, width, height)
+            out.append(CameraCalibration(camera, fit.coefs, [str(i) for i in range(len(xyz))],
+                                         fit.residuals_px, fit.rmse_px, fit.n_points,
+                                         np.zeros(0, dtype=np.int64), fit.condition_number,
+                                         "points"))
+        else:
+            width, height = image_sizes[c]
+            points = to_gaptrack_pixels(uv[:, c], height, "dltdv")
+            out.append(calibrate_camera(name, xyz, points, width=width, height=height,
+                                        estimate_distortion=estimate_distortion))
+    return out
+
+
+def calibration_image(path: str | Path) -> NDArray[np.uint8]:
+    """A grey calibration image: the image itself, or the median of a video's first frames."""
+    path = Path(path)
+    if is_image(path):
+        return to_grey(read_image(path), path)
+    frames = [f for _, f in zip(range(MEDIAN_FRAMES), (f for _, f in iter_frames(path)),
+                                strict=False)]
+    return np.median(np.stack(frames), axis=0).astype(np.uint8)
+
+
+def object_correspondences(obj: CalibrationObject, image: NDArray
+                           ) -> tuple[NDArray, NDArray, list[str]]:
+    """Detect the object's tags and pair their corners with the object's 3-D points.
+
+    Returns object points (M, 3), pixels (M, 2) and labels ``"<tag_id>:<corner>"``.
+    """
+    if not obj.tags:
+        raise InputError(f"calibration object {obj.name!r} carries no tags",
+                         hint="give digitised points with --points instead")
+    book = Codebook([t.tag_id for t in obj.tags], name=obj.name)
+    xyz, uv, labels = [], [], []
+    for det in detect(image, codebook=book):
+        corners = obj.tag_points(det.tag_id)[:4]
+        xyz.append(corners)
+        uv.append(det.corners)
+        labels.extend(f"{det.tag_id}:{i}" for i in range(4))
+    if not xyz:
+        return np.zeros((0, 3)), np.zeros((0, 2)), []
+    return np.concatenate(xyz), np.concatenate(uv), labels
+
+
+def calibrate_images(obj: CalibrationObject, images: Mapping[str, str | Path], *,
+                     estimate_distortion: bool = True,
+                     distortion_terms: Sequence[str] = GRID_DISTORTION,
+                     ) -> list[CameraCalibration]:
+    """Calibrate each camera from its image (or short video) of a tagged object.
+
+    Parameters
+    ----------
+    obj : CalibrationObject
+        With tags (e.g. a Lego grid).
+    images : mapping of camera name to image or video path
+    estimate_distortion : bool
+        Estimate lens distortion jointly with the camera (default).
+    distortion_terms : sequence of str
+        Which of ``k1, k2, p1, p2, k3`` to estimate.
+    """
+    out = []
+    for name, path in images.items():
+        image = calibration_image(path)
+        xyz, uv, labels = object_correspondences(obj, image)
+        n_tags = len(labels) // 4
+        if n_tags * 4 < max(MIN_POINTS, 16 if estimate_distortion else MIN_POINTS):
+            raise GeometryError(f"camera {name}: found {n_tags} of the object's "
+                                f"{len(obj.tags)} tags, too few to calibrate", path=path,
+                                hint="check that the image shows the calibration object")
+        try:
+            out.append(calibrate_camera(name, xyz, uv, width=image.shape[1],
+                                        height=image.shape[0],
+                                        estimate_distortion=estimate_distortion,
+                                        labels=labels, distortion_terms=distortion_terms,
+                                        source="images"))
+        except GeometryError as err:
+            raise GeometryError(f"camera {name}: {err.message}", path=path,
+                                hint=err.hint) from err
+    return out
+
+
+def calibration_frame(cals: Sequence[CameraCalibration]) -> pd.DataFrame:
+    """The ``calibration`` table: one row per camera."""
+    df = cameras_to_frame([c.camera for c in cals])
+    for k in range(11):
+        df[f"L{k + 1}"] = [c.coefs[k] for c in cals]
+    centres = np.array([c.camera.centre for c in cals])
+    df["centre_x_m"], df["centre_y_m"], df["centre_z_m"] = centres.T
+    df["n_points"] = [c.n_points for c in cals]
+    df["n_outliers"] = [len(c.outliers) for c in cals]
+    df["rmse_px"] = [c.rmse_px for c in cals]
+    df["condition_number"] = [c.condition_number for c in cals]
+    df["source"] = [c.source for c in cals]
+    return df[CALIBRATION.names]
+
+
+def write_calibration(cals: Sequence[CameraCalibration], path: str | Path, *,
+                      force: bool = False) -> Path:
+    """Write ``calibration.parquet`` atomically."""
+    return write_table(calibration_frame(cals), path, CALIBRATION, force=force)
+
+
+def read_calibration(path: str | Path) -> list[Camera]:
+    """Cameras of a ``calibration.parquet`` (validated)."""
+    df = read_table(path, CALIBRATION)
+    if df.empty:
+        raise InputError("calibration holds no camera", path=path)
+    return cameras_from_frame(df)
+
+
+def report(cals: Sequence[CameraCalibration]) -> dict:
+    """A JSON-ready summary: per camera RMSE, points, outliers, position, worst points."""
+    return {"cameras": [{
+        "camera": c.camera.name, "rmse_px": c.rmse_px, "n_points": c.n_points,
+        "n_outliers": len(c.outliers), "condition_number": c.condition_number,
+        "centre_m": [float(v) for v in c.camera.centre],
+        "focal_px": float(c.camera.K[0, 0]),
+        "distortion": [float(v) for v in c.camera.dist],
+        "worst_points": [{"point": lab, "residual_px": r} for lab, r in c.worst_points()],
+    } for c in cals]}
+
+
+def export_dlt(cameras: Sequence[Camera], path: str | Path, *,
+               convention: Convention = "dltdv",
+               profiles_path: str | Path | None = None) -> None:
+    """Write DLTdv/easyWand ``*_dltCoefs.csv`` (or Argus) coefficients, and optionally a
+    DLTdv profile file carrying the lens distortion the 11 coefficients cannot hold."""
+    coefs = np.column_stack([dlt_from_camera(c) for c in cameras])
+    coefs = coefs_from_gaptrack(coefs, [c.height for c in cameras], convention)
+    write_atomic(path, lambda p: write_dlt_coefs(p, coefs))
+    if profiles_path is not None:
+        profiles = [CameraProfile.from_camera(c, k + 1, convention)
+                    for k, c in enumerate(cameras)]
+        write_atomic(profiles_path, lambda p: write_profiles(p, profiles))
+
+
+def import_dlt(path: str | Path, *, image_sizes: Sequence[tuple[int, int]],
+               names: Sequence[str] | None = None, convention: Convention = "dltdv",
+               profiles: Sequence[CameraProfile] | None = None) -> list[CameraCalibration]:
+    """Cameras from DLTdv/easyWand/Argus coefficients (11 x C), with optional profiles."""
+    raw = read_dlt_coefs(path)
+    n = raw.shape[1]
+    names = list(names) if names is not None else [f"cam{c + 1}" for c in range(n)]
+    if len(names) != n or len(image_sizes) != n:
+        raise InputError(f"the file holds {n} cameras but {len(names)} names and "
+                         f"{len(image_sizes)} image sizes were given", path=path)
+    coefs = coefs_to_gaptrack(raw, [h for _, h in image_sizes], convention)
+    out = []
+    for k, name in enumerate(names):
+        width, height = image_sizes[k]
+        cam = camera_from_dlt(coefs[:, k], name=name, width=width, height=height)
+        if profiles is not None:
+            _, dist = profiles[k].intrinsics(convention)
+            cam = Camera(name, cam.K, dist, cam.R, cam.t, width, height)
+        out.append(CameraCalibration(cam, coefs[:, k], [], np.zeros((0, 2)), float("nan"), 0,
+                                     np.zeros(0, dtype=np.int64), float("nan"),
+                                     f"{convention}-import"))
+    return out
