@@ -49,7 +49,7 @@ def test_grid_calibration_meets_accuracy(grid_session):
         assert len(cal.outliers) == 0
         # the whole model (distortion included) predicts where points of the volume land
         shift = np.linalg.norm(cal.camera.project(inside) - true.project(inside), axis=1)
-        assert np.nanmax(shift) < 0.5
+        assert np.nanmax(shift) < 0.25
 
 
 def test_cli_images_writes_table_and_json(grid_session, tmp_path):

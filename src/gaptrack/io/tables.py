@@ -200,7 +200,9 @@ visible bool - | all corners inside the image, printed face toward the camera, n
 """))
 
 TABLES: dict[str, TableSchema] = {
-    s.name: s for s in (CAMERAS, CALIBRATION, DETECTIONS, TRUTH_TRIAL, TRUTH_BODY, TRUTH_TAGS, TRUTH_CORNERS)
+    s.name: s
+    for s in (CAMERAS, CALIBRATION, DETECTIONS, TRUTH_TRIAL, TRUTH_BODY, TRUTH_TAGS,
+              TRUTH_CORNERS)
 }
 
 
