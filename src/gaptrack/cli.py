@@ -371,3 +371,66 @@ def _convention(name: str) -> str:
     if name not in ("dltdv", "dltdv8", "argus"):
         raise typer.BadParameter(f"unknown format {name!r}: {_CONVENTION_HELP}")
     return name
+
+
+@app.command()
+@reports_errors
+def reconstruct(
+    videos: Annotated[
+        list[Path] | None,
+        typer.Argument(help="One video per camera (camera = stem); none: every trial of "
+                            "--config."),
+    ] = None,
+    config: Annotated[Path, typer.Option(help="Pipeline or session config (TOML).")] = Path(
+        "session.toml"),
+    output: Annotated[Path, typer.Option("-o", "--output", help="Output folder.")] = Path("out"),
+    calibration: Annotated[
+        Path | None,
+        typer.Option(help="calibration.parquet (default: calibrate from the config's images)."),
+    ] = None,
+    jobs: Annotated[int | None, typer.Option(help="Worker processes (default: all cores).")] = (
+        None),
+    force: Annotated[bool, typer.Option("--force", help="Overwrite existing results.")] = False,
+) -> None:
+    """Detect tags and reconstruct tag and body poses (track frame): one trial, or a session."""
+    from gaptrack.calibration import read_calibration
+    from gaptrack.config import load_config
+    from gaptrack.io.atomic import check_writable
+    from gaptrack.reconstruct.run import reconstruct_trial
+    from gaptrack.reconstruct.session import reconstruct_session, write_trial
+
+    cfg = load_config(config)
+    bar, update = _progress_bar("detecting")
+    if not videos:
+        task = bar.task_ids[0]
+
+        def trial_progress(trial: str, done: int, total: int) -> None:
+            bar.update(task, description=f"reconstructing {trial}", completed=done,
+                       total=total)
+
+        with bar:
+            statuses = reconstruct_session(cfg, output, calibration=calibration, force=force,
+                                           jobs=jobs, progress=trial_progress)
+        for st in statuses:
+            colour = typer.colors.GREEN if st.status == "ok" else typer.colors.RED
+            typer.secho(f"{st.trial}: {st.status}" + (f" ({st.message})" if st.message else ""),
+                        fg=colour)
+        failed = sum(st.status != "ok" for st in statuses)
+        typer.echo(f"{len(statuses) - failed} of {len(statuses)} trials reconstructed -> "
+                   f"{output}")
+        if failed:
+            raise typer.Exit(1)
+        return
+    if calibration is None:
+        raise typer.BadParameter("give --calibration for a single trial's videos")
+    for name in ("detections", "poses", "body"):
+        check_writable(output / f"{name}.parquet", force=force)
+    cameras = read_calibration(calibration)
+    with bar:
+        result = reconstruct_trial(videos, cameras, cfg, jobs=jobs, progress=update)
+    for warning in result.warnings:
+        typer.secho(f"warning: {warning}", err=True, fg=typer.colors.YELLOW)
+    write_trial(result, output, force=force)
+    seen = int((result.body.n_cameras > 0).sum())
+    typer.echo(f"{len(result.detections)} detections; body seen in {seen} of "
+               f"{len(result.body)} frames -> {output}")

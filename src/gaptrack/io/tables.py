@@ -71,6 +71,8 @@ def _cols(spec: str) -> tuple[Column, ...]:
     """Parse ``name dtype unit | description`` lines (one per column)."""
     out = []
     for line in spec.strip().splitlines():
+        if not line.strip():
+            continue
         head, _, desc = line.partition("|")
         name, dtype, unit = head.split()
         out.append(Column(name, dtype, unit, desc.strip()))
@@ -134,6 +136,47 @@ vc float64 px | tag centre row
 hamming int64 bits | bit errors corrected when decoding
 quality float64 - | detection quality score in [0, 1]
 """))
+
+_SD_COLS = """
+sd_x_mm float64 mm | standard deviation of x (covariance of the pose fit)
+sd_y_mm float64 mm | standard deviation of y
+sd_z_mm float64 mm | standard deviation of z
+sd_yaw_deg float64 deg | standard deviation of yaw
+sd_pitch_deg float64 deg | standard deviation of pitch
+sd_roll_deg float64 deg | standard deviation of roll
+single_camera bool - | the pose rests on one camera (PnP): depth is weakly determined
+"""
+
+POSES = TableSchema("poses", "tag in one trial frame (NaN where no camera saw it)", _cols("""
+frame int64 - | trial frame (0-based, after per-camera frame offsets)
+time_s float64 s | frame / fps
+tag_id int64 - | BEEtag ID
+x_m float64 m | tag centre x (track frame)
+y_m float64 m | tag centre y
+z_m float64 m | tag centre z
+yaw_deg float64 deg | tag yaw alpha (z-y'-x'' Euler angles, docs/conventions.md)
+pitch_deg float64 deg | tag pitch beta (nose up positive)
+roll_deg float64 deg | tag roll gamma
+n_cameras int64 - | cameras whose corners were used (0: not seen)
+reproj_rms_px float64 px | RMS reprojection error of the corners
+""" + _SD_COLS))
+
+BODY = TableSchema("body", "trial frame of the body (NaN where no tag was seen)", _cols("""
+frame int64 - | trial frame
+time_s float64 s | frame / fps
+com_x_m float64 m | centre of mass x (track frame)
+com_y_m float64 m | centre of mass y
+com_z_m float64 m | centre of mass z
+head_x_m float64 m | head (anterior end) x
+head_y_m float64 m | head y
+head_z_m float64 m | head z
+yaw_deg float64 deg | body yaw alpha
+pitch_deg float64 deg | body pitch beta (nose up positive)
+roll_deg float64 deg | body roll gamma
+n_tags int64 - | body tags seen in this frame
+n_cameras int64 - | cameras that saw at least one body tag
+reproj_rms_px float64 px | RMS reprojection error of all body-tag corners
+""" + _SD_COLS.replace("of x (", "of the CoM x (")))
 
 TRUTH_TRIAL = TableSchema("truth_trial", "simulated trial (studio ground truth)", _cols("""
 trial string - | trial name
@@ -201,8 +244,8 @@ visible bool - | all corners inside the image, printed face toward the camera, n
 
 TABLES: dict[str, TableSchema] = {
     s.name: s
-    for s in (CAMERAS, CALIBRATION, DETECTIONS, TRUTH_TRIAL, TRUTH_BODY, TRUTH_TAGS,
-              TRUTH_CORNERS)
+    for s in (CAMERAS, CALIBRATION, DETECTIONS, POSES, BODY, TRUTH_TRIAL, TRUTH_BODY,
+              TRUTH_TAGS, TRUTH_CORNERS)
 }
 
 

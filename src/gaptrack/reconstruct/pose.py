@@ -1,11 +1,12 @@
-"""6-DoF pose of a square tag from one or more calibrated cameras.
+"""6-DoF poses of tags and of rigid bodies carrying tags, from calibrated cameras.
 
-The tag is a known square of side ``s`` (docs/conventions.md: corners in the tag frame at
-``s * TAG_CORNERS``). With two or more cameras the corners are triangulated and the tag
-model is fitted to them (Kabsch) for a first pose; with one camera the first pose comes
-from OpenCV's square-planar PnP (IPPE). The pose is then refined by minimising the
-reprojection error of all corners in all cameras jointly, through each camera's full
-lens model, with ``scipy.optimize.least_squares``.
+A rigid object is a set of model points in its own frame (a tag: its four outer corners
+``s * TAG_CORNERS``, docs/conventions.md; a body: the corners of all its tags placed in
+the body frame). With two or more cameras the seen points are triangulated and the model
+is fitted to them (Kabsch) for a first pose; with one camera the first pose comes from
+OpenCV's square-planar PnP (IPPE) on one tag. The pose is then refined by minimising the
+reprojection error of all points in all cameras jointly, through each camera's full lens
+model, with ``scipy.optimize.least_squares``.
 
 Uncertainty is the Gauss-Newton covariance ``sigma^2 (J^T J)^-1`` at the optimum, with
 ``sigma`` the larger of the fitted residual scale and the expected corner noise
@@ -15,7 +16,7 @@ reported as standard deviations of position (m) and of yaw, pitch and roll (rad)
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -33,17 +34,17 @@ from gaptrack.tags.codebook import TAG_CORNERS
 
 @dataclass(frozen=True)
 class TagPose:
-    """A refined tag pose, ``X_world = R @ X_tag + p``.
+    """A refined pose, ``X_world = R @ X_model + p``.
 
     Attributes
     ----------
     R : ndarray, shape (3, 3)
     p : ndarray, shape (3,)
-        Tag centre (m).
+        Origin of the model frame (a tag's centre) in the world (m).
     n_cameras : int
-        Cameras that contributed corners.
+        Cameras that contributed points.
     reproj_rms_px : float
-        RMS reprojection error over all corner coordinates (px).
+        RMS reprojection error over all point coordinates (px).
     sd_position_m : ndarray, shape (3,)
         Standard deviation of x, y, z.
     sd_angles_rad : ndarray, shape (3,)
@@ -67,6 +68,24 @@ class TagPose:
         return float(yaw), float(pitch), float(roll)
 
 
+@dataclass(frozen=True)
+class Sighting:
+    """Model points of one rigid object seen by one camera.
+
+    Attributes
+    ----------
+    camera : str
+    model : ndarray, shape (K, 3)
+        Points in the object's frame.
+    uv : ndarray, shape (K, 2)
+        Their observed pixels.
+    """
+
+    camera: str
+    model: NDArray[np.float64]
+    uv: NDArray[np.float64]
+
+
 def _kabsch(model: NDArray, points: NDArray) -> tuple[NDArray, NDArray]:
     """Rotation and translation that best map ``model`` (N, 3) onto ``points`` (N, 3)."""
     mc, pc = model.mean(0), points.mean(0)
@@ -77,64 +96,56 @@ def _kabsch(model: NDArray, points: NDArray) -> tuple[NDArray, NDArray]:
     return R, pc - R @ mc
 
 
-def _pnp(camera: Camera, model: NDArray, uv: NDArray) -> tuple[NDArray, NDArray]:
-    ok, rvec, tvec = cv2.solvePnP(model, uv, camera.K, camera.dist,
+def _pnp_square(camera: Camera, model: NDArray, uv: NDArray) -> tuple[NDArray, NDArray]:
+    """Pose of a square (its 4 model corners, any placement) from one camera (IPPE)."""
+    centre = model.mean(0)
+    frame, _ = _kabsch(TAG_CORNERS, (model - centre) / np.linalg.norm(model[1] - model[0]))
+    local = (model - centre) @ frame  # the square in its own frame, z = 0
+    ok, rvec, tvec = cv2.solvePnP(local, uv, camera.K, camera.dist,
                                   flags=cv2.SOLVEPNP_IPPE_SQUARE)
     if not ok:
-        raise GeometryError("PnP failed for a single-camera tag pose")
-    R_cam = cv2.Rodrigues(rvec)[0]
-    # tag -> camera, then camera -> world
-    R = camera.R.T @ R_cam
-    return R, camera.R.T @ (tvec.ravel() - camera.t)
+        raise GeometryError("PnP failed for a single-camera pose")
+    R_sq = camera.R.T @ cv2.Rodrigues(rvec)[0]
+    p_sq = camera.R.T @ (tvec.ravel() - camera.t)
+    R = R_sq @ frame.T
+    return R, p_sq - R @ centre
 
 
-def estimate_tag_pose(
-    cameras: Mapping[str, Camera],
-    corners: Mapping[str, ArrayLike],
-    size_m: float,
-    *,
-    corner_sigma_px: float = 0.1,
-) -> TagPose:
-    """Pose of one tag from its corners seen in one or more cameras.
+def estimate_pose(cameras: Mapping[str, Camera], sightings: Sequence[Sighting], *,
+                  corner_sigma_px: float = 0.1) -> TagPose:
+    """Pose of a rigid object from its model points seen in one or more cameras.
 
     Parameters
     ----------
     cameras : mapping of name to Camera
-    corners : mapping of camera name to array_like, shape (4, 2)
-        Detected outer corners (px), docs/conventions.md order; at least one camera.
-    size_m : float
-        Side of the tag's outer black square.
+    sightings : sequence of Sighting
+        At least one; points are matched by their model coordinates across cameras for
+        the first pose, so several cameras' sightings of one point must repeat its model
+        coordinates exactly (they do when they come from one tag definition). A single
+        camera needs a whole tag (4 corners in model order).
     corner_sigma_px : float
         Expected corner noise, the floor of the uncertainty scale.
-
-    Returns
-    -------
-    TagPose
     """
-    names = [n for n in corners if n in cameras]
-    missing = [n for n in corners if n not in cameras]
+    missing = sorted({s.camera for s in sightings if s.camera not in cameras})
     if missing:
         raise GeometryError(f"no calibration for camera(s) {', '.join(missing)}")
-    if not names:
-        raise GeometryError("a tag pose needs corners from at least one camera")
-    if not size_m > 0:
-        raise GeometryError("tag size must be positive")
-    model = size_m * TAG_CORNERS
-    cams = [cameras[n] for n in names]
-    uv = np.stack([np.asarray(corners[n], dtype=float).reshape(4, 2) for n in names])
-    if len(cams) >= 2:
-        R0, p0 = _kabsch(model, triangulate(cams, uv))
-    else:
-        R0, p0 = _pnp(cams[0], model, uv[0])
+    if not sightings:
+        raise GeometryError("a pose needs points seen by at least one camera")
+    names = sorted({s.camera for s in sightings})
+    R0, p0 = _initial_pose(cameras, sightings, names)
+    model = [np.asarray(s.model, float) for s in sightings]
+    uv = [np.asarray(s.uv, float) for s in sightings]
+    cams = [cameras[s.camera] for s in sightings]
+    scale = max(float(np.ptp(np.vstack(model), axis=0).max()), 1e-6)
 
     def residuals(x: NDArray) -> NDArray:
         R = R0 @ Rotation.from_rotvec(x[:3]).as_matrix()
-        world = (model @ R.T) + (p0 + x[3:])
-        return np.concatenate([(cam.project(world) - obs).ravel()
-                               for cam, obs in zip(cams, uv, strict=True)])
+        p = p0 + x[3:]
+        return np.concatenate([(cam.project(m @ R.T + p) - obs).ravel()
+                               for cam, m, obs in zip(cams, model, uv, strict=True)])
 
-    fit = least_squares(residuals, np.zeros(6), method="lm", x_scale=np.r_[[0.01] * 3,
-                                                                          [size_m] * 3])
+    fit = least_squares(residuals, np.zeros(6), method="lm",
+                        x_scale=np.r_[[0.01] * 3, [scale] * 3])
     R = R0 @ Rotation.from_rotvec(fit.x[:3]).as_matrix()
     p = p0 + fit.x[3:]
     res = fit.fun
@@ -144,9 +155,55 @@ def estimate_tag_pose(
         cov = sigma2 * np.linalg.inv(fit.jac.T @ fit.jac)
     except np.linalg.LinAlgError:
         cov = np.full((6, 6), np.inf)
-    sd_angles = _euler_sd(R, cov[:3, :3])
-    return TagPose(R, p, len(cams), float(np.sqrt(np.mean(res**2))),
-                   np.sqrt(np.clip(np.diag(cov)[3:], 0, None)), sd_angles, len(cams) == 1)
+    return TagPose(R, p, len(names), float(np.sqrt(np.mean(res**2))),
+                   np.sqrt(np.clip(np.diag(cov)[3:], 0, None)), _euler_sd(R, cov[:3, :3]),
+                   len(names) == 1)
+
+
+def _initial_pose(cameras, sightings, names) -> tuple[NDArray, NDArray]:
+    if len(names) >= 2:
+        keys = {}
+        for s in sightings:
+            for m in np.asarray(s.model, float):
+                keys.setdefault(m.tobytes(), m)
+        index = {k: i for i, k in enumerate(keys)}
+        uv = np.full((len(names), len(keys), 2), np.nan)
+        for s in sightings:
+            c = names.index(s.camera)
+            for m, obs in zip(np.asarray(s.model, float), np.asarray(s.uv, float),
+                              strict=True):
+                uv[c, index[m.tobytes()]] = obs
+        points = triangulate([cameras[n] for n in names], uv)
+        ok = np.isfinite(points).all(axis=1)
+        if ok.sum() >= 3:
+            return _kabsch(np.array(list(keys.values()))[ok], points[ok])
+    whole = [s for s in sightings if len(s.model) >= 4]
+    if not whole:
+        raise GeometryError("too few points for a first pose: need a whole tag in one "
+                            "camera or three points seen by two cameras")
+    best = max(whole, key=lambda s: len(s.model))
+    return _pnp_square(cameras[best.camera], np.asarray(best.model[:4], float),
+                       np.asarray(best.uv[:4], float))
+
+
+def estimate_tag_pose(cameras: Mapping[str, Camera], corners: Mapping[str, ArrayLike],
+                      size_m: float, *, corner_sigma_px: float = 0.1) -> TagPose:
+    """Pose of one tag (centre and orientation) from its corners in one or more cameras.
+
+    Parameters
+    ----------
+    cameras : mapping of name to Camera
+    corners : mapping of camera name to array_like, shape (4, 2)
+        Detected outer corners (px), docs/conventions.md order; at least one camera.
+    size_m : float
+        Side of the tag's outer black square.
+    """
+    if not size_m > 0:
+        raise GeometryError("tag size must be positive")
+    model = size_m * TAG_CORNERS
+    sightings = [Sighting(n, model, np.asarray(c, dtype=float).reshape(4, 2))
+                 for n, c in corners.items()]
+    return estimate_pose(cameras, sightings, corner_sigma_px=corner_sigma_px)
 
 
 def _euler_sd(R: NDArray, cov_rotvec: NDArray, eps: float = 1e-6) -> NDArray:

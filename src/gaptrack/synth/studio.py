@@ -274,6 +274,20 @@ def simulate_session(preset: StudioPreset, trials: Sequence[tuple[str, TrialSpec
     return out
 
 
+def body_toml(preset: StudioPreset) -> list[str]:
+    """The ``[body]`` table of a preset's simulated body (gaptrack.body.model format)."""
+    body = preset.body
+    tb = body.template
+    lines = ["[body]", f'name = "{preset.name}"', f"length_m = {tb.length_m}",
+             f"mass_kg = {tb.mass_kg}", f"hip_height_m = {tb.hip_height_m}"]
+    if tb.inertia_kg_m2 is not None:
+        lines.append(f"inertia_kg_m2 = {tb.inertia_kg_m2}")
+    head = ", ".join(f"{v}" for v in body.head_offset)
+    offset = ", ".join(f"{v}" for v in body.tag_offset_m)
+    return [*lines, f"head_m = [{head}]", "", "[[body.tags]]", f"id = {body.tag_id}",
+            f"size_m = {body.tag_size_m}", f"position_m = [{offset}]", ""]
+
+
 def _session_toml(preset: StudioPreset, trials, cameras, placement: Placement) -> str:
     """The pipeline config of a studio session (track placed in the calibration frame)."""
     # the calibration (object) frame relates to the track frame by X_track = R X_obj + p,
@@ -288,10 +302,7 @@ def _session_toml(preset: StudioPreset, trials, cameras, placement: Placement) -
         "[track]", "# the track frame in the calibration frame: origin and yaw of +x",
         f"origin_m = [{origin[0]:.6f}, {origin[1]:.6f}, {origin[2]:.6f}]", "yaw_deg = 0.0",
         f"width_m = {preset.track_width_m}", f"gap_depth_m = {preset.gap_depth_m:.6f}", "",
-        "[body]", f'preset = "{preset.name}"', f"tag_id = {preset.body.tag_id}",
-        f"tag_size_m = {preset.body.tag_size_m}",
-        "tag_offset_m = [" + ", ".join(f"{v}" for v in preset.body.tag_offset_m) + "]",
-        f"length_m = {preset.body.length_m}", "",
+        *body_toml(preset),
     ]
     for name, spec in trials:
         gap = "inf" if not np.isfinite(spec.gap_length_m) else f"{spec.gap_length_m:.6f}"

@@ -17,10 +17,11 @@ import numpy as np
 import pandas as pd
 
 from gaptrack.errors import ConfigError, InputError
-from gaptrack.io.media import iter_frames, probe
+from gaptrack.io.media import is_image, iter_frames, probe
 from gaptrack.io.tables import DETECTIONS
 from gaptrack.tags.codebook import Codebook
 from gaptrack.tags.detect import detect
+from gaptrack.tags.track import track
 
 Progress = Callable[[int, int], None]
 """``progress(frames_done, frames_total)`` across all inputs."""
@@ -36,6 +37,8 @@ class DetectOptions:
     ids: tuple[int, ...] | None = None
     threshold: float | None = None
     min_side_px: float = 10.0
+    tracking: bool = True
+    """Videos: search near known tags between full-frame detections (``track``)."""
 
     def codebook(self) -> Codebook:
         if self.ids is not None:
@@ -71,9 +74,14 @@ def _detect_file(path: str, options: DetectOptions, queue=None) -> dict[str, np.
     book = options.codebook()
     frames, ids, corners, hamming, quality = [], [], [], [], []
     done = 0
-    for index, frame in iter_frames(path):
-        for det in detect(frame, codebook=book, threshold=options.threshold,
-                          min_side_px=options.min_side_px):
+    kwargs = {"codebook": book, "threshold": options.threshold,
+              "min_side_px": options.min_side_px}
+    if options.tracking and not is_image(path):
+        per_frame = enumerate(track((f for _, f in iter_frames(path)), **kwargs))
+    else:
+        per_frame = ((index, detect(frame, **kwargs)) for index, frame in iter_frames(path))
+    for index, found in per_frame:
+        for det in found:
             frames.append(index)
             ids.append(det.tag_id)
             corners.append(det.corners)

@@ -26,6 +26,7 @@ the torque of gravity is nose-down, as its figure 4(b) shows.
 
 from __future__ import annotations
 
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -129,60 +130,187 @@ def _initial(body: TemplateBody, v0, beta0, omega0, theta0):
     return v0.ravel(), beta0.ravel(), omega0.ravel(), theta0.ravel(), v0.shape
 
 
-def _run(body, v0, beta0, omega0, theta0, dt, t_max, fall, record):
-    """Integrate every initial condition; returns t_fall and (optionally) histories."""
+def _check_run(dt: float, t_max: float, fall: str, jobs: int) -> None:
+    if not t_max > 0:
+        raise ConfigError("template: t_max must be positive")
     if fall not in FALL_MODES:
         raise ConfigError(f"template: unknown fall mode {fall!r}", hint=f"use {FALL_MODES}")
     if not 0 < dt <= 0.01:
         raise ConfigError("template: dt must lie in (0, 0.01] s")
+    if isinstance(jobs, bool) or not isinstance(jobs, int | np.integer) or jobs < 1:
+        raise ConfigError(f"template: jobs must be a positive integer, got {jobs!r}")
+
+
+# Conditions integrated together: large enough for numpy's per-call overhead (and the
+# few slow conditions of each chunk) not to matter, small enough to stay in cache.
+CHUNK = 65536
+# A phase's arrays are compacted once this fraction of their rows has left the phase.
+_COMPACT = 0.25
+
+
+class _Phase:
+    """Contiguous state of the conditions in one phase; rows that left it are parked.
+
+    A parked row keeps being integrated (cheaper than masking every step) in a state that
+    can neither finish nor change phase, and is dropped at the next compaction.
+    """
+
+    def __init__(self, names: tuple[str, ...], capacity: int):
+        self.names = names
+        self.cols = {k: np.empty(capacity) for k in names}
+        self.idx = np.empty(capacity, dtype=np.intp)
+        self.n = 0
+        self.parked = 0
+
+    def view(self, name: str) -> NDArray[np.float64]:
+        return self.cols[name][: self.n]
+
+    def append(self, idx: NDArray[np.intp], **cols: NDArray[np.float64]) -> None:
+        m, k = self.n, self.n + idx.size
+        self.idx[m:k] = idx
+        for name, values in cols.items():
+            self.cols[name][m:k] = values
+        self.n = k
+
+    def park(self, rows: NDArray[np.intp], **cols: float) -> None:
+        self.idx[rows] = -1
+        for name, value in cols.items():
+            self.cols[name][rows] = value
+        self.parked += rows.size
+
+    def live(self) -> int:
+        return self.n - self.parked
+
+    def compact(self) -> None:
+        """Move the live rows to the front, keeping their order."""
+        if self.parked <= _COMPACT * self.n:
+            return
+        keep = np.flatnonzero(self.idx[: self.n] >= 0)
+        for arr in (self.idx, *self.cols.values()):
+            arr[: keep.size] = arr[keep]
+        self.n, self.parked = keep.size, 0
+
+
+def _fall_times(body, v0, beta0, omega0, theta0, dt, n_steps, fall, record=None):
+    """Head-landing times (s, NaN if beyond ``n_steps``) of flat initial conditions.
+
+    The explicit Euler scheme of the module docstring, with the conditions of each phase
+    held in contiguous buffers and updated in place. ``record``, if given, is called at the
+    start of every step with the (4, N) snapshot head_z, beta, omega, com_z (NaN for
+    conditions already landed).
+    """
     b, z_hip = body.length_m, body.hip_height_m
-    v = v0 / np.cos(theta0)
-    cos_theta = np.cos(theta0)
+    half_b = 0.5 * b
+    gain = body.mass_kg * G * b / (2.0 * body.inertia)
+    g_dt = G * dt
     n = v0.size
-    beta, omega = beta0.copy(), omega0.copy()
-    falling = np.zeros(n, dtype=bool)
-    com_z = z_hip + 0.5 * b * np.sin(beta)
-    com_vz = np.zeros(n)
-    head_z = z_hip + b * np.sin(beta)
-    t_fall = np.where(head_z <= 0, 0.0, np.nan)
-    active = np.flatnonzero(head_z > 0)
-    hist = [] if record else None
-    n_steps = int(np.ceil(t_max / dt))
+    v = v0 / np.cos(theta0)
+    head0 = z_hip + b * np.sin(beta0)
+    t_fall = np.where(head0 <= 0, 0.0, np.nan)
+    start = np.flatnonzero(head0 > 0)
+    m = start.size
+    # phase 1, losing support; phase 2, free fall (``om_dt`` = omega dt, constant there)
+    p1 = _Phase(("v", "cos_theta", "beta", "omega", "head"), m)
+    p1.append(start, v=v[start], cos_theta=np.cos(theta0[start]), beta=beta0[start],
+              omega=omega0[start], head=head0[start])
+    p2 = _Phase(("beta", "omega", "om_dt", "z", "vz", "head"), m)
+    cos_b, reach, tmp, new_head = (np.empty(m) for _ in range(4))
     for step in range(n_steps):
-        if record:
-            snap = np.full((4, n), np.nan)
-            snap[:, active] = head_z[active], beta[active], omega[active], com_z[active]
-            hist.append(snap)
-        if active.size == 0:
+        if record is not None:
+            record(_snapshot(p1, p2, n, z_hip, half_b))
+        if p1.live() + p2.live() == 0:
             break
         t = step * dt
-        a = active
-        reach = (v[a] * t / b) * np.cos(beta[a]) / cos_theta[a]
-        newly = (~falling[a]) & (reach >= 1.0)
-        if newly.any():
-            idx = a[newly]
-            falling[idx] = True
-            com_z[idx] = z_hip + 0.5 * b * np.sin(beta[idx])
-            com_vz[idx] = 0.0 if fall == "paper" else 0.5 * b * np.cos(beta[idx]) * omega[idx]
-        fall_a = falling[a]
-        alpha = np.where(fall_a, 0.0, pitch_acceleration(body, np.clip(reach, 0.0, 1.0), beta[a]))
-        # explicit Euler, every state advanced from the values at t
-        new_beta = beta[a] + omega[a] * dt
-        omega[a] = omega[a] + alpha * dt
-        com_z[a] = np.where(fall_a, com_z[a] + com_vz[a] * dt, com_z[a])
-        com_vz[a] = np.where(fall_a, com_vz[a] - G * dt, com_vz[a])
-        beta[a] = new_beta
-        new_head = np.where(
-            fall_a, com_z[a] + 0.5 * b * np.sin(beta[a]), z_hip + b * np.sin(beta[a])
-        )
-        done = new_head <= 0
-        if done.any():
-            prev = head_z[a[done]]
-            frac = prev / (prev - new_head[done])
-            t_fall[a[done]] = t + frac * dt
-        head_z[a] = new_head
-        active = a[~done]
-    return t_fall, hist
+        n1 = p1.n
+        beta, omega = p1.view("beta"), p1.view("omega")
+        c, r = np.cos(beta, out=cos_b[:n1]), reach[:n1]
+        np.multiply(p1.view("v"), t, out=r)
+        r /= b
+        r *= c
+        r /= p1.view("cos_theta")
+        rows = np.flatnonzero(r >= 1.0)
+        if rows.size:
+            # the posterior passes the edge: free fall from this step on
+            vz = 0.0 if fall == "paper" else half_b * c[rows] * omega[rows]
+            p2.append(p1.idx[rows], beta=beta[rows], omega=omega[rows],
+                      om_dt=omega[rows] * dt, z=z_hip + half_b * np.sin(beta[rows]), vz=vz,
+                      head=p1.view("head")[rows])
+            p1.park(rows, v=0.0, beta=np.pi / 2, omega=0.0)
+            r[rows] = 0.0
+        # phase 1: omega += -xi (m g b / 2 I) cos(beta) dt, beta += omega dt (old omega)
+        np.maximum(r, 0.0, out=r)
+        r *= gain
+        r *= c
+        r *= dt
+        om_dt = np.multiply(omega, dt, out=tmp[:n1])
+        omega -= r
+        beta += om_dt
+        h = np.sin(beta, out=new_head[:n1])
+        h *= b
+        h += z_hip
+        _land(p1, h, t, dt, t_fall, v=0.0, beta=np.pi / 2, omega=0.0)
+        # phase 2: beta += omega dt, z += vz dt, vz -= g dt
+        if p2.n:
+            n2 = p2.n
+            p2.view("beta")[:] += p2.view("om_dt")
+            z_step = np.multiply(p2.view("vz"), dt, out=tmp[:n2])
+            p2.view("z")[:] += z_step
+            p2.view("vz")[:] -= g_dt
+            h = np.sin(p2.view("beta"), out=new_head[:n2])
+            h *= half_b
+            h += p2.view("z")
+            _land(p2, h, t, dt, t_fall, z=np.inf, vz=0.0)
+        p1.compact()
+        p2.compact()
+    return t_fall
+
+
+def _land(phase: _Phase, new_head, t, dt, t_fall, **parked: float) -> None:
+    """Store the head-landing time of rows whose head reached the surface; park them."""
+    head = phase.view("head")
+    rows = np.flatnonzero(new_head <= 0)
+    if rows.size:
+        prev = head[rows]
+        t_fall[phase.idx[rows]] = t + prev / (prev - new_head[rows]) * dt
+        phase.park(rows, **parked)
+        new_head[rows] = np.inf
+    head[:] = new_head
+
+
+def _snapshot(p1: _Phase, p2: _Phase, n: int, z_hip: float, half_b: float):
+    snap = np.full((4, n), np.nan)
+    for phase in (p1, p2):
+        live = np.flatnonzero(phase.idx[: phase.n] >= 0)
+        beta = phase.view("beta")[live]
+        z = z_hip + half_b * np.sin(beta) if phase is p1 else phase.view("z")[live]
+        snap[:, phase.idx[live]] = phase.view("head")[live], beta, phase.view("omega")[live], z
+    return snap
+
+
+def _fall_times_chunked(body, v0, beta0, omega0, theta0, dt, n_steps, fall):
+    """:func:`_fall_times` over consecutive chunks of :data:`CHUNK` conditions."""
+    out = np.empty(v0.size)
+    for lo in range(0, v0.size, CHUNK):
+        s = slice(lo, lo + CHUNK)
+        out[s] = _fall_times(body, v0[s], beta0[s], omega0[s], theta0[s], dt, n_steps, fall)
+    return out
+
+
+def _fall_times_parallel(body, v0, beta0, omega0, theta0, dt, n_steps, fall, jobs):
+    """Split whole chunks across ``jobs`` worker processes; identical to ``jobs=1``."""
+    n_chunks = -(-v0.size // CHUNK)
+    jobs = min(jobs, n_chunks)
+    if jobs <= 1:
+        return _fall_times_chunked(body, v0, beta0, omega0, theta0, dt, n_steps, fall)
+    bounds = [CHUNK * (n_chunks * k // jobs) for k in range(jobs + 1)]
+    parts = [slice(lo, hi) for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)]
+    with ProcessPoolExecutor(max_workers=jobs) as pool:
+        futures = [
+            pool.submit(_fall_times_chunked, body, v0[s], beta0[s], omega0[s], theta0[s],
+                        dt, n_steps, fall)
+            for s in parts
+        ]
+        return np.concatenate([f.result() for f in futures])
 
 
 def max_gap(
@@ -195,6 +323,7 @@ def max_gap(
     dt: float = 1e-3,
     t_max: float = 2.0,
     fall: str = "paper",
+    jobs: int = 1,
 ) -> NDArray[np.float64]:
     """Maximal traversable gap length ``d = v0 t_fall`` (m), broadcast over the inputs.
 
@@ -212,10 +341,15 @@ def max_gap(
         give ``inf``.
     fall : {"paper", "keep-velocity"}
         Free-fall start: from rest (eq. 6) or with the CoM's vertical velocity at the edge.
+    jobs : int
+        Worker processes; inputs larger than one chunk (:data:`CHUNK` conditions) are split
+        across them by whole chunks, so the result does not depend on ``jobs``.
     """
     body = _body(body)
+    _check_run(dt, t_max, fall, jobs)
     v0f, beta0f, omega0f, theta0f, shape = _initial(body, v0, beta0, omega0, theta0)
-    t_fall, _ = _run(body, v0f, beta0f, omega0f, theta0f, dt, t_max, fall, record=False)
+    n_steps = int(np.ceil(t_max / dt))
+    t_fall = _fall_times_parallel(body, v0f, beta0f, omega0f, theta0f, dt, n_steps, fall, jobs)
     return np.where(np.isnan(t_fall), np.inf, v0f * t_fall).reshape(shape)
 
 
@@ -232,8 +366,11 @@ def simulate(
 ) -> TemplateResult:
     """Full trajectories of the template for flattened initial conditions (see :func:`max_gap`)."""
     body = _body(body)
+    _check_run(dt, t_max, fall, 1)
     v0f, beta0f, omega0f, theta0f, _ = _initial(body, v0, beta0, omega0, theta0)
-    t_fall, hist = _run(body, v0f, beta0f, omega0f, theta0f, dt, t_max, fall, record=True)
+    hist: list[NDArray[np.float64]] = []
+    n_steps = int(np.ceil(t_max / dt))
+    t_fall = _fall_times(body, v0f, beta0f, omega0f, theta0f, dt, n_steps, fall, hist.append)
     stack = np.stack(hist, axis=-1)  # (4, N, T)
     t = np.arange(stack.shape[-1]) * dt
     head_x = v0f[:, None] * t[None, :]

@@ -1,0 +1,188 @@
+"""Reconstructing one trial: detections in every camera -> tag poses -> body poses.
+
+Frame synchronisation: frame ``f`` of camera ``c``'s video shows trial frame
+``f - offset[c]`` (``session.frame_offsets`` of the config). A trial frame that a camera
+did not record (before its first frame, after its last, or dropped) simply has no
+detections from it; poses are computed from the cameras that did see the tag, and a
+frame nobody saw stays a row of NaN (``n_cameras = 0``): nothing is interpolated.
+
+Poses are computed in the calibration frame and expressed in the track frame of the
+config (``[track]``). The body pose is fitted to the corners of all its tags at once
+(tags placed in the body frame, origin at the CoM); the head is the body model's head
+point.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from gaptrack.config import PipelineConfig
+from gaptrack.errors import GeometryError, InputError
+from gaptrack.geometry.camera import Camera
+from gaptrack.geometry.rotations import matrix_to_euler
+from gaptrack.io.media import probe
+from gaptrack.io.tables import BODY, POSES
+from gaptrack.reconstruct.pose import Sighting, TagPose, estimate_pose
+from gaptrack.tags.codebook import TAG_CORNERS
+from gaptrack.tags.run import DetectOptions, camera_name, detect_files
+
+Progress = Callable[[str, int, int], None]
+
+
+@dataclass(frozen=True)
+class TrialResult:
+    """Tables of one reconstructed trial, and what could not be computed."""
+
+    detections: pd.DataFrame
+    poses: pd.DataFrame
+    body: pd.DataFrame
+    warnings: list[str] = field(default_factory=list)
+
+
+def check_inputs(videos: Sequence[Path], cameras: Sequence[Camera],
+                 config: PipelineConfig) -> tuple[dict[str, Path], list[str]]:
+    """Match videos to calibrated cameras; fail on what cannot work, warn on the rest."""
+    by_camera = {camera_name(v): Path(v) for v in videos}
+    if len(by_camera) != len(videos):
+        raise InputError("two videos have the same camera name (file stem)",
+                         hint="name each video after its camera, e.g. dorsal1.mp4")
+    calibrated = {c.name: c for c in cameras}
+    unknown = sorted(set(by_camera) - set(calibrated))
+    if unknown:
+        raise InputError(f"no calibration for camera(s) {', '.join(unknown)} "
+                         f"(calibrated: {', '.join(calibrated)})",
+                         hint="name the videos after the calibrated cameras")
+    warnings = []
+    lengths = {}
+    for name, path in by_camera.items():
+        info = probe(path)
+        cam = calibrated[name]
+        if (info.width, info.height) != (cam.width, cam.height):
+            raise InputError(f"video is {info.width}x{info.height} but camera {name} was "
+                             f"calibrated at {cam.width}x{cam.height}", path=path,
+                             hint="use the calibration made for these cameras")
+        if info.is_video and np.isfinite(info.fps) and abs(info.fps - config.fps) > 1e-3 * (
+                config.fps):
+            warnings.append(f"{path}: {info.fps:g} frames/s in the file, {config.fps:g} in "
+                            "the config (the config's rate is used)")
+        lengths[name] = info.n_frames - config.offset(name)
+    if len(set(lengths.values())) > 1:
+        warnings.append("videos cover different numbers of trial frames: " + ", ".join(
+            f"{n} {k}" for n, k in lengths.items()) + "; missing frames stay NaN")
+    if len(by_camera) < 2:
+        warnings.append("one camera only: poses come from single-camera PnP (flagged)")
+    return by_camera, warnings
+
+
+def _pose_row(frame: int, fps: float, pose: TagPose | None, config: PipelineConfig,
+              extra: dict) -> dict:
+    row = {"frame": frame, "time_s": frame / fps, **extra}
+    if pose is None:
+        return row
+    R = config.track.rotation_to_track(pose.R)
+    p = config.track.to_track(pose.p)
+    yaw, pitch, roll = matrix_to_euler(R)
+    sd_p = pose.sd_position_m @ np.abs(config.track.R)  # yaw-only change of frame
+    row.update({"x_m": p[0], "y_m": p[1], "z_m": p[2], "yaw_deg": np.degrees(yaw),
+                "pitch_deg": np.degrees(pitch), "roll_deg": np.degrees(roll),
+                "n_cameras": pose.n_cameras, "reproj_rms_px": pose.reproj_rms_px,
+                "sd_x_mm": 1e3 * sd_p[0], "sd_y_mm": 1e3 * sd_p[1], "sd_z_mm": 1e3 * sd_p[2],
+                "sd_yaw_deg": np.degrees(pose.sd_angles_rad[0]),
+                "sd_pitch_deg": np.degrees(pose.sd_angles_rad[1]),
+                "sd_roll_deg": np.degrees(pose.sd_angles_rad[2]),
+                "single_camera": pose.single_camera, "_R": R, "_p": p})
+    return row
+
+
+def reconstruct_trial(videos: Sequence[str | Path], cameras: Sequence[Camera],
+                      config: PipelineConfig, *, jobs: int | None = None,
+                      progress: Callable[[int, int], None] | None = None) -> TrialResult:
+    """Detect, then estimate every tag's and the body's pose in every trial frame."""
+    videos = [Path(v) for v in videos]
+    by_camera, warnings = check_inputs(videos, cameras, config)
+    calibrated = {c.name: c for c in cameras if c.name in by_camera}
+    body = config.body
+    ids = tuple(body.tag_ids) if config.codebook is None else None
+    options = DetectOptions(config.codebook or "master", ids)
+    detections = detect_files(list(by_camera.values()), options, jobs=jobs, progress=progress)
+    det = detections[detections.tag_id.isin(body.tag_ids)]
+    corners = det[[f"{a}{i}" for i in range(4) for a in "uv"]].to_numpy().reshape(-1, 4, 2)
+    trial_frame = det.frame.to_numpy() - np.array([config.offset(c) for c in det.camera])
+    seen: dict[int, dict[int, dict[str, np.ndarray]]] = {}
+    duplicates = 0
+    for f, cam, tag, c in zip(trial_frame, det.camera, det.tag_id, corners, strict=True):
+        slot = seen.setdefault(int(f), {}).setdefault(int(tag), {})
+        if cam in slot:
+            duplicates += 1
+            slot[cam] = None  # the same ID twice in one frame: ambiguous, use neither
+        else:
+            slot[cam] = c
+    if duplicates:
+        warnings.append(f"{duplicates} duplicate tag IDs within single frames were ignored")
+    n_frames = max([probe(v).n_frames - config.offset(c) for c, v in by_camera.items()]
+                   + [0])
+    tag_rows, body_rows = [], []
+    for f in range(n_frames):
+        in_frame = seen.get(f, {})
+        sightings = []
+        for tag in body.tags:
+            obs = {c: uv for c, uv in in_frame.get(tag.tag_id, {}).items() if uv is not None}
+            pose = None
+            if obs:
+                model = tag.size_m * TAG_CORNERS
+                try:
+                    pose = estimate_pose(calibrated, [Sighting(c, model, uv)
+                                                      for c, uv in obs.items()])
+                except GeometryError as err:
+                    warnings.append(f"frame {f}, tag {tag.tag_id}: {err.message}")
+            tag_rows.append(_pose_row(f, config.fps, pose, config,
+                                      {"tag_id": tag.tag_id,
+                                       "n_cameras": 0 if pose is None else pose.n_cameras}))
+            sightings += [Sighting(c, tag.corners(), uv) for c, uv in obs.items()]
+        bpose = None
+        if sightings:
+            try:
+                bpose = estimate_pose(calibrated, sightings)
+            except GeometryError as err:
+                warnings.append(f"frame {f}, body: {err.message}")
+        n_tags = sum(1 for t in body.tags if any(v is not None for v in
+                                                 in_frame.get(t.tag_id, {}).values()))
+        body_rows.append(_pose_row(f, config.fps, bpose, config,
+                                   {"n_tags": n_tags,
+                                    "n_cameras": 0 if bpose is None else bpose.n_cameras}))
+    if not any(r.get("_p") is not None for r in body_rows):
+        warnings.append(f"the body's tag(s) {body.tag_ids} were never seen")
+    return TrialResult(detections, _poses_frame(tag_rows), _body_frame(body_rows, body),
+                       warnings)
+
+
+def _poses_frame(rows: list[dict]) -> pd.DataFrame:
+    df = pd.DataFrame(rows).drop(columns=["_R", "_p"], errors="ignore")
+    df = df.reindex(columns=POSES.names)
+    df["single_camera"] = df["single_camera"].fillna(False).astype(bool)
+    return df.astype({"frame": "int64", "tag_id": "int64", "n_cameras": "int64"})
+
+
+def _body_frame(rows: list[dict], body) -> pd.DataFrame:
+    out = []
+    for r in rows:
+        row = {k: r.get(k, np.nan) for k in ("frame", "time_s", "yaw_deg", "pitch_deg",
+                                             "roll_deg", "n_tags", "n_cameras",
+                                             "reproj_rms_px", "sd_x_mm", "sd_y_mm", "sd_z_mm",
+                                             "sd_yaw_deg", "sd_pitch_deg", "sd_roll_deg")}
+        row["single_camera"] = bool(r.get("single_camera", False))
+        com = r.get("_p")
+        if com is None:
+            com, head = np.full(3, np.nan), np.full(3, np.nan)
+        else:
+            head = com + r["_R"] @ body.head
+        row.update({"com_x_m": com[0], "com_y_m": com[1], "com_z_m": com[2],
+                    "head_x_m": head[0], "head_y_m": head[1], "head_z_m": head[2]})
+        out.append(row)
+    df = pd.DataFrame(out)[BODY.names]
+    return df.astype({"frame": "int64", "n_tags": "int64", "n_cameras": "int64"})
