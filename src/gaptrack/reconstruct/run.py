@@ -164,7 +164,7 @@ def reconstruct_trial(videos: Sequence[str | Path], cameras: Sequence[Camera],
 def _poses_frame(rows: list[dict]) -> pd.DataFrame:
     df = pd.DataFrame(rows).drop(columns=["_R", "_p"], errors="ignore")
     df = df.reindex(columns=POSES.names)
-    df["single_camera"] = df["single_camera"].fillna(False).astype(bool)
+    df["single_camera"] = df["single_camera"].map(lambda v: v is True)
     return df.astype({"frame": "int64", "tag_id": "int64", "n_cameras": "int64"})
 
 

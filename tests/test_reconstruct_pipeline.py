@@ -1,0 +1,135 @@
+"""End-to-end reconstruction of the studio's sample trials against their exact truth."""
+
+from __future__ import annotations
+
+import dataclasses
+from itertools import islice
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from gaptrack.calibration import calibrate_images, load_object
+from gaptrack.cli import app
+from gaptrack.config import load_config
+from gaptrack.errors import InputError
+from gaptrack.geometry import Camera
+from gaptrack.io.media import VideoWriter, iter_frames
+from gaptrack.io.tables import BODY, POSES, TRUTH_BODY, read_table
+from gaptrack.reconstruct.run import reconstruct_trial
+
+SAMPLES = Path(__file__).resolve().parents[1] / "sample_videos"
+LIMITS = {"animal": {"com": 1.0, "head": 1.5, "pitch": 0.7},
+          "robot": {"com": 2.0, "head": 3.0, "pitch": 0.7}}
+
+
+def _session(name):
+    folder = SAMPLES / name
+    cfg = load_config(folder / "session.toml")
+    cals = calibrate_images(load_object(folder / "calibration" / "object.toml"),
+                            {c: folder / "calibration" / f"{c}.png" for c in cfg.cameras})
+    return cfg, [c.camera for c in cals]
+
+
+@pytest.fixture(scope="module", params=["animal", "robot"])
+def reconstructed(request):
+    cfg, cameras = _session(request.param)
+    trial = cfg.trials[0]
+    videos = [trial.folder / f"{c}.mp4" for c in cfg.cameras]
+    return request.param, cfg, reconstruct_trial(videos, cameras, cfg, jobs=1)
+
+
+def test_accuracy_against_truth(reconstructed):
+    """CoM, head and pitch errors (track frame) with gaptrack's own calibration."""
+    name, cfg, result = reconstructed
+    truth = read_table(cfg.trials[0].folder / "truth" / "body.parquet", TRUTH_BODY)
+    m = result.body.merge(truth, on="frame", suffixes=("", "_t"))
+    m = m[m.n_cameras >= 2]
+    assert len(m) > 0.8 * len(truth)
+
+    def rms(prefix):
+        return 1e3 * np.sqrt(np.mean(sum((m[f"{prefix}_{a}_m"] - m[f"{prefix}_{a}_m_t"]) ** 2
+                                         for a in "xyz")))
+
+    assert rms("com") <= LIMITS[name]["com"]
+    assert rms("head") <= LIMITS[name]["head"]
+    assert np.sqrt(np.mean((m.pitch_deg - m.pitch_deg_t) ** 2)) <= LIMITS[name]["pitch"]
+    assert not result.warnings
+
+
+def test_tables_follow_their_schemas_and_mark_gaps(reconstructed):
+    _, cfg, result = reconstructed
+    assert list(result.poses.columns) == POSES.names
+    assert list(result.body.columns) == BODY.names
+    unseen = result.body[result.body.n_cameras == 0]
+    assert unseen[["com_x_m", "pitch_deg", "head_z_m"]].isna().all().all()
+    assert len(result.body) == result.body.frame.max() + 1  # one row per frame, no gaps
+    assert result.body.time_s.iloc[1] == pytest.approx(1 / cfg.fps)
+
+
+def _short_copy(src: Path, dst: Path, start: int, stop: int) -> Path:
+    frames = [f for _, f in islice(iter_frames(src), start, stop)]
+    with VideoWriter(dst, 500.0, (frames[0].shape[1], frames[0].shape[0])) as w:
+        for f in frames:
+            w.write(f)
+    return dst
+
+
+@pytest.fixture(scope="module")
+def animal_short(tmp_path_factory):
+    """The animal trial's frames 60-100, with dorsal2 starting 5 frames late."""
+    cfg, cameras = _session("animal")
+    trial = cfg.trials[0].folder
+    out = tmp_path_factory.mktemp("short")
+    videos = [_short_copy(trial / "dorsal1.mp4", out / "dorsal1.mp4", 60, 100),
+              _short_copy(trial / "dorsal2.mp4", out / "dorsal2.mp4", 65, 100)]
+    return cfg, cameras, videos
+
+
+def test_frame_offsets_and_different_lengths(animal_short):
+    cfg, cameras, videos = animal_short
+    shifted = dataclasses.replace(cfg, frame_offsets={"dorsal2": -5})
+    result = reconstruct_trial(videos, cameras, shifted, jobs=1)
+    # frames 0-4 are seen by dorsal1 alone; later frames by both, at the same poses
+    assert (result.body.n_cameras.iloc[:5] == 1).all()
+    assert (result.body.n_cameras.iloc[5:] == 2).all()
+    assert result.body.single_camera.iloc[:5].all()
+    truth = read_table(cfg.trials[0].folder / "truth" / "body.parquet", TRUTH_BODY)
+    truth = truth.iloc[60:100].reset_index(drop=True)
+    err = (result.body.com_x_m - truth.com_x_m).iloc[5:].abs().max()
+    assert err < 1e-3
+    unsynced = reconstruct_trial(videos, cameras, cfg, jobs=1)
+    assert any("different numbers of trial frames" in w for w in unsynced.warnings)
+
+
+def test_hard_inputs(animal_short, tmp_path):
+    cfg, cameras, videos = animal_short
+    renamed = tmp_path / "topcam.mp4"
+    renamed.write_bytes(videos[0].read_bytes())
+    with pytest.raises(InputError, match="no calibration for camera"):
+        reconstruct_trial([renamed, videos[1]], cameras, cfg, jobs=1)
+    other = [Camera(c.name, c.K, c.dist, c.R, c.t, 1920, 1080) for c in cameras]
+    with pytest.raises(InputError, match="calibrated at 1920x1080"):
+        reconstruct_trial(videos, other, cfg, jobs=1)
+    tag = dataclasses.replace(cfg.body.tags[0], tag_id=1039)
+    absent = dataclasses.replace(cfg, body=dataclasses.replace(cfg.body, tags=(tag,)),
+                                 codebook=None)
+    result = reconstruct_trial(videos, cameras, absent, jobs=1)
+    assert any("never seen" in w for w in result.warnings)
+    assert result.body.com_x_m.isna().all() and len(result.body) == 40
+
+
+def test_cli_session_mode(tmp_path):
+    out = tmp_path / "out"
+    result = CliRunner().invoke(app, ["reconstruct", "--config",
+                                      str(SAMPLES / "animal" / "session.toml"), "-o", str(out),
+                                      "--jobs", "1"])
+    assert result.exit_code == 0, result.output
+    body = pd.read_parquet(out / "animal-gap0.8bl" / "body.parquet")
+    assert body.n_cameras.max() == 3
+    assert (out / "calibration.parquet").exists()
+    again = CliRunner().invoke(app, ["reconstruct", "--config",
+                                     str(SAMPLES / "animal" / "session.toml"), "-o", str(out)])
+    assert again.exit_code == 1 and "--force" in again.output
