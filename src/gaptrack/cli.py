@@ -434,3 +434,53 @@ def reconstruct(
     seen = int((result.body.n_cameras > 0).sum())
     typer.echo(f"{len(result.detections)} detections; body seen in {seen} of "
                f"{len(result.body)} frames -> {output}")
+
+
+@app.command()
+@reports_errors
+def validate(
+    images: Annotated[
+        list[Path] | None, typer.Argument(help="One image of the object per camera (stem).")
+    ] = None,
+    calibration: Annotated[Path | None, typer.Option(help="calibration.parquet")] = None,
+    object_: Annotated[
+        str, typer.Option("--object", help="Tags at designed poses (TOML) or shipped name.")
+    ] = "accuracy-object",
+    simulate: Annotated[
+        bool, typer.Option(help="Run the check in the studio (renders grid and object).")
+    ] = False,
+    preset: Annotated[str, typer.Option(help="Studio preset for --simulate.")] = "animal",
+    placements: Annotated[int, typer.Option(help="Object placements for --simulate.")] = 5,
+    output: Annotated[
+        Path | None, typer.Option("-o", "--output", help="Write the per-tag errors (.csv).")
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
+    force: Annotated[bool, typer.Option("--force", help="Overwrite the output.")] = False,
+) -> None:
+    """The paper's BEEtag accuracy check: measured vs designed tag poses, error s.d."""
+    import json
+
+    from gaptrack.calibration import load_object, read_calibration
+    from gaptrack.io.atomic import check_writable, write_atomic
+    from gaptrack.reconstruct.validate import simulate_validation, validate_object
+
+    if output is not None:
+        check_writable(output, force=force)
+    if simulate:
+        result, _ = simulate_validation(preset, placements=placements)
+    else:
+        if not images or calibration is None:
+            raise typer.BadParameter("give the object's images and --calibration, or --simulate")
+        result = validate_object(load_object(object_), [{p.stem: p for p in images}],
+                                 read_calibration(calibration))
+    if output is not None:
+        write_atomic(output, lambda p: result.errors.to_csv(p, index=False), force=force)
+    summary = result.summary()
+    if as_json:
+        typer.echo(json.dumps(summary))
+        return
+    typer.echo(f"{summary['n_tags']} tags measured ({summary['missing']} missing): "
+               f"s.d. of position error {summary['sd_position_mm']:.3f} mm, of orientation "
+               f"error {summary['sd_angle_deg']:.3f} deg (paper: 1.2 mm, 1.1 deg)")
+    for name, value in summary["sd_per_axis"].items():
+        typer.echo(f"  s.d. {name}: {value:.3f}")

@@ -121,7 +121,32 @@ def load_object(source: str | Path) -> CalibrationObject:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"malformed TOML: {err}", path=path) from err
+    if "tag" in data and "lego" not in data:
+        return _tag_board(data, path)
     return _lego_grid(data, path)
+
+
+def _tag_board(data: dict, path: Path) -> CalibrationObject:
+    """Tags at known poses (``[[tag]]``: id, size_mm, position_mm, rotation_deg)."""
+    from gaptrack.geometry.rotations import euler_to_matrix
+
+    tags = []
+    for k, spec in enumerate(_get(data, "tag", path, list)):
+        where = f"tag[{k}]."
+        position = _get(spec, "position_mm", path, list, where)
+        angles = spec.get("rotation_deg", [0.0, 0.0, 0.0])
+        if len(position) != 3 or len(angles) != 3:
+            raise ConfigError(f"{where}position_mm and rotation_deg need three numbers",
+                              path=path)
+        R = euler_to_matrix(*np.radians(np.asarray(angles, dtype=float)))
+        tags.append(TagPlacement(int(_get(spec, "id", path, int, where)),
+                                 float(_get(spec, "size_mm", path, (int, float), where)) / 1000,
+                                 R, np.asarray(position, dtype=float) / 1000))
+    if len({t.tag_id for t in tags}) != len(tags):
+        raise ConfigError("a tag ID appears twice", path=path)
+    labels = [f"{t.tag_id}:c" for t in tags]
+    return CalibrationObject(str(data.get("name", path.stem)), labels,
+                             np.array([t.centre for t in tags]), tuple(tags))
 
 
 def _lego_grid(data: dict, path: Path) -> CalibrationObject:

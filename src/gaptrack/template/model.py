@@ -22,12 +22,18 @@ advances by ``omega dt``). The maximal traversable gap length is ``d = v0 t_fall
 ``t_fall`` the time the head reaches surface level (linearly interpolated inside the
 last step). The paper writes eq. 3 without the minus sign; with beta positive nose-up
 the torque of gravity is nose-down, as its figure 4(b) shows.
+
+Each phase holds its conditions in contiguous buffers updated in place, in chunks of
+:data:`CHUNK` conditions, optionally spread over worker processes (``jobs``); every
+condition sees the same floating-point operations whatever the chunking, so results do not
+depend on ``jobs``. During phase 1 the reported CoM height is ``z_hip + (b / 2) sin(beta)``.
 """
 
 from __future__ import annotations
 
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
+from itertools import pairwise
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -287,28 +293,28 @@ def _snapshot(p1: _Phase, p2: _Phase, n: int, z_hip: float, half_b: float):
     return snap
 
 
-def _fall_times_chunked(body, v0, beta0, omega0, theta0, dt, n_steps, fall):
-    """:func:`_fall_times` over consecutive chunks of :data:`CHUNK` conditions."""
+def _fall_times_chunked(body, v0, beta0, omega0, theta0, dt, n_steps, fall, chunk):
+    """:func:`_fall_times` over consecutive chunks of ``chunk`` conditions."""
     out = np.empty(v0.size)
-    for lo in range(0, v0.size, CHUNK):
-        s = slice(lo, lo + CHUNK)
+    for lo in range(0, v0.size, chunk):
+        s = slice(lo, lo + chunk)
         out[s] = _fall_times(body, v0[s], beta0[s], omega0[s], theta0[s], dt, n_steps, fall)
     return out
 
 
 def _fall_times_parallel(body, v0, beta0, omega0, theta0, dt, n_steps, fall, jobs):
     """Split whole chunks across ``jobs`` worker processes; identical to ``jobs=1``."""
-    n_chunks = -(-v0.size // CHUNK)
+    chunk = CHUNK
+    n_chunks = -(-v0.size // chunk)
     jobs = min(jobs, n_chunks)
     if jobs <= 1:
-        return _fall_times_chunked(body, v0, beta0, omega0, theta0, dt, n_steps, fall)
-    bounds = [CHUNK * (n_chunks * k // jobs) for k in range(jobs + 1)]
-    parts = [slice(lo, hi) for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)]
+        return _fall_times_chunked(body, v0, beta0, omega0, theta0, dt, n_steps, fall, chunk)
+    bounds = [chunk * (n_chunks * k // jobs) for k in range(jobs + 1)]
     with ProcessPoolExecutor(max_workers=jobs) as pool:
         futures = [
-            pool.submit(_fall_times_chunked, body, v0[s], beta0[s], omega0[s], theta0[s],
-                        dt, n_steps, fall)
-            for s in parts
+            pool.submit(_fall_times_chunked, body, v0[lo:hi], beta0[lo:hi], omega0[lo:hi],
+                        theta0[lo:hi], dt, n_steps, fall, chunk)
+            for lo, hi in pairwise(bounds)
         ]
         return np.concatenate([f.result() for f in futures])
 

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from matplotlib import colormaps
 from matplotlib.figure import Figure
 from numpy.typing import ArrayLike, NDArray
 
@@ -43,6 +44,7 @@ FIGURE6_AXES: dict[str, tuple[NDArray[np.float64], NDArray[np.float64], float]] 
 }
 FIGURE6_FR = np.round(np.linspace(0.1, 5.0, 50), 10)
 PLOT_SUFFIXES = (".png", ".pdf")
+_CMAP = colormaps["viridis"].with_extremes(bad="0.8")
 
 
 @dataclass(frozen=True)
@@ -126,6 +128,7 @@ def froude_grid(
     theta0: float = 0.0,
     *,
     fall: str = "paper",
+    t_max: float = 2.0,
     jobs: int = 1,
 ) -> SweepResult:
     """Maximal traversable gap over the outer product of Fr, beta0 and omega0 (figure 6).
@@ -141,8 +144,9 @@ def froude_grid(
         Initial pitch rate (rad/s); default the body's figure-6 axis.
     theta0 : float
         Angle of incidence (rad).
-    fall, jobs
-        As for :func:`gaptrack.template.max_gap`.
+    fall, t_max, jobs
+        As for :func:`gaptrack.template.max_gap` (``inf`` where the head is still above the
+        surface at ``t_max``).
     """
     body = _body(body)
     name = _preset_name(body)
@@ -158,7 +162,7 @@ def froude_grid(
     theta0 = float(theta0)
     v0 = fr * np.sqrt(_G * body.hip_height_m)
     d = max_gap(body, v0[:, None, None], beta0[None, :, None], omega0[None, None, :], theta0,
-                fall=fall, jobs=jobs)
+                fall=fall, t_max=t_max, jobs=jobs)
     return SweepResult(body, fr, beta0, omega0, d, theta0, fall, name)
 
 
@@ -203,28 +207,30 @@ def sweep_figure(
     Left: d over Fr and beta0 at the grid omega0 nearest ``omega0`` (rad/s). Right: d over
     Fr and omega0 at the grid beta0 nearest ``beta0`` (rad; default the body's typical
     pitch, or the middle of the axis for a custom body). One colour scale, a white contour
-    at 1 body length (the paper's finite gap), approach speed on the top axis.
+    at 1 body length (the paper's finite gap), approach speed on the top axis; cells with
+    ``d = inf`` (head still above the surface at ``t_max``) are masked (grey).
     """
     if beta0 is None:
         typical = FIGURE6_AXES.get(result.name)
         beta0 = np.radians(typical[2]) if typical else float(np.median(result.beta0))
     k_omega, k_beta = _nearest(result.omega0, omega0), _nearest(result.beta0, beta0)
-    d_bl = result.d_bl
-    finite = d_bl[np.isfinite(d_bl)]
-    vmin, vmax = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
+    d_bl = np.ma.masked_invalid(result.d_bl)
+    slices = (d_bl[:, :, k_omega].T, d_bl[:, k_beta, :].T)
+    shown = np.ma.concatenate([c.ravel() for c in slices]).compressed()
+    vmin, vmax = (float(shown.min()), float(shown.max())) if shown.size else (0.0, 1.0)
     scale = np.sqrt(_G * result.body.hip_height_m)
     fig = Figure(figsize=(10, 4.2), layout="constrained")
     axes = fig.subplots(1, 2)
     panels = [
-        (d_bl[:, :, k_omega].T, np.degrees(result.beta0), "initial pitch β0 (deg)",
+        (slices[0], np.degrees(result.beta0), "initial pitch β0 (deg)",
          f"ω0 = {np.degrees(result.omega0[k_omega]):.0f} deg/s"),
-        (d_bl[:, k_beta, :].T, np.degrees(result.omega0), "initial pitch rate ω0 (deg/s)",
+        (slices[1], np.degrees(result.omega0), "initial pitch rate ω0 (deg/s)",
          f"β0 = {np.degrees(result.beta0[k_beta]):.0f} deg"),
     ]
     for ax, (c, y, ylabel, title) in zip(axes, panels, strict=True):
-        mesh = ax.pcolormesh(result.fr, y, c, shading="nearest", cmap="viridis",
-                             vmin=vmin, vmax=vmax)
-        if c.shape[0] > 1 and c.shape[1] > 1 and np.nanmin(c) < 1 < np.nanmax(c):
+        mesh = ax.pcolormesh(result.fr, y, c, shading="nearest", cmap=_CMAP, vmin=vmin,
+                             vmax=vmax)
+        if min(c.shape) > 1 and c.min() < 1 < c.max():
             ax.contour(result.fr, y, c, levels=[1.0], colors="white", linewidths=1.2)
         ax.set_xlabel("Froude number Fr = v0 / √(g z_hip)")
         ax.set_ylabel(ylabel)
