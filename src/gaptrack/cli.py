@@ -484,3 +484,68 @@ def validate(
                f"error {summary['sd_angle_deg']:.3f} deg (paper: 1.2 mm, 1.1 deg)")
     for name, value in summary["sd_per_axis"].items():
         typer.echo(f"  s.d. {name}: {value:.3f}")
+
+
+template_app = typer.Typer(help="The paper's gap-traversal template (section 3.3).",
+                           invoke_without_command=True)
+app.add_typer(template_app, name="template")
+_BODY_HELP = "animal, robot or tailed-robot."
+_FALL_HELP = "paper (free fall from rest) or keep-velocity."
+
+
+@template_app.callback()
+@reports_errors
+def template(
+    ctx: typer.Context,
+    body: Annotated[str, typer.Option(help=_BODY_HELP)] = "animal",
+    v0: Annotated[float | None, typer.Option("--v0", help="Approach speed, m/s.")] = None,
+    beta0: Annotated[float, typer.Option("--beta0", help="Initial pitch, deg.")] = 0.0,
+    omega0: Annotated[float, typer.Option("--omega0", help="Initial pitch rate, deg/s.")] = 0.0,
+    theta0: Annotated[float, typer.Option("--theta0", help="Angle of incidence, deg.")] = 0.0,
+    fall: Annotated[str, typer.Option(help=_FALL_HELP)] = "paper",
+    as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+) -> None:
+    """Maximal traversable gap length d for one set of initial conditions."""
+    import json
+    import math
+
+    from gaptrack.template import case_summary
+
+    if ctx.invoked_subcommand is not None:
+        return
+    if v0 is None:
+        raise typer.BadParameter("give --v0 (m/s), or use `gaptrack template sweep`")
+    result = case_summary(body, v0, math.radians(beta0), math.radians(omega0),
+                          math.radians(theta0), fall=fall)
+    if as_json:
+        typer.echo(json.dumps(result))
+        return
+    typer.echo(f"d = {result['d_m']:.4f} m = {result['d_bl']:.3f} body lengths "
+               f"(Fr {result['fr']:.2f}, head at the surface after {result['t_fall_s']:.4f} s)")
+
+
+@template_app.command("sweep")
+@reports_errors
+def template_sweep(
+    output: Annotated[Path, typer.Option("-o", "--output", help="Figure .png or .pdf.")],
+    body: Annotated[str, typer.Option(help=_BODY_HELP)] = "animal",
+    table: Annotated[Path | None, typer.Option(help="Also write the grid as CSV.")] = None,
+    theta0: Annotated[float, typer.Option("--theta0", help="Angle of incidence, deg.")] = 0.0,
+    fall: Annotated[str, typer.Option(help=_FALL_HELP)] = "paper",
+    jobs: Annotated[int, typer.Option(help="Worker processes.")] = 1,
+    force: Annotated[bool, typer.Option("--force", help="Overwrite the outputs.")] = False,
+) -> None:
+    """The paper's figure-6 grids: d over Froude number, initial pitch and pitch rate."""
+    import math
+
+    from gaptrack.io.atomic import check_writable, write_atomic
+    from gaptrack.template import froude_grid, plot_sweep
+
+    check_writable(output, force=force)
+    if table is not None:
+        check_writable(table, force=force)
+    result = froude_grid(body, theta0=math.radians(theta0), fall=fall, jobs=jobs)
+    plot_sweep(result, output, force=force)
+    if table is not None:
+        write_atomic(table, lambda p: result.to_frame().to_csv(p, index=False), force=force)
+    typer.echo(f"{result.d.size} initial conditions -> {output}")

@@ -83,6 +83,7 @@ class PipelineConfig:
     codebook: str | None = None
     trials: tuple[TrialEntry, ...] = ()
     calibration: Mapping = field(default_factory=dict)
+    classify: Mapping = field(default_factory=dict)
 
     def offset(self, camera: str) -> int:
         return self.frame_offsets.get(camera, 0)
@@ -143,4 +144,4 @@ def load_config(path: str | Path) -> PipelineConfig:
         trials.append(TrialEntry(str(entry["name"]), path.parent / str(entry["folder"]), gap))
     return PipelineConfig(path, float(fps), tuple(cameras), placement, body,
                           dict(offsets), session.get("codebook"), tuple(trials),
-                          data.get("calibration", {}))
+                          data.get("calibration", {}), data.get("classify", {}))

@@ -14,6 +14,7 @@ In a pipeline TOML (``[body]`` table)::
     hip_height_m = 0.005
     mass_kg = 0.0025
     head_m = [0.025, 0.0, 0.0]        # or: shape_points = "robot-shell.csv" (x,y,z, m)
+    box_m = [0.05, 0.023, 0.007]      # optional shape: a box centred on the CoM
     [[body.tags]]
     id = 2615
     size_m = 0.016
@@ -136,6 +137,10 @@ def load_body(table: Mapping, *, path: str | Path | None = None,
                              path=shape_path) from err
         if len(shape) == 0:
             raise InputError("the body shape point cloud is empty", path=shape_path)
+    if shape is None and "box_m" in table:
+        half = _vector(table, "box_m", where, path) / 2
+        shape = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1)
+                          for sz in (-1, 1)]) * half
     if "head_m" in table:
         head = _vector(table, "head_m", where, path)
     elif shape is not None:

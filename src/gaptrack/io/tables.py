@@ -178,6 +178,51 @@ n_cameras int64 - | cameras that saw at least one body tag
 reproj_rms_px float64 px | RMS reprojection error of all body-tag corners
 """ + _SD_COLS.replace("of x (", "of the CoM x (")))
 
+KINEMATICS = TableSchema("kinematics", "trial frame, 4-frame averaged (docs/kinematics.md)",
+                         _cols("""
+frame int64 - | trial frame
+time_s float64 s | frame / fps
+speed_m_s float64 m/s | horizontal CoM speed v
+vertical_speed_m_s float64 m/s | vertical CoM speed
+pitch_deg float64 deg | body pitch beta (nose up positive)
+pitch_rate_deg_s float64 deg/s | pitch angular velocity omega
+yaw_deg float64 deg | body yaw alpha
+roll_deg float64 deg | body roll gamma
+heading_deg float64 deg | direction of the horizontal CoM velocity
+com_x_m float64 m | CoM forward position x
+com_z_m float64 m | CoM height
+head_x_m float64 m | head forward position x
+head_z_m float64 m | head height
+"""))
+
+TRIAL = TableSchema("trial", "trial (a session table concatenates them)", _cols("""
+trial string - | trial name
+status string - | ok or rejected
+reason string - | why a trial was rejected
+gap_length_m float64 m | gap length L (inf for a cliff)
+encounter_frame int64 - | first frame with the head at the near edge (-1: none)
+t_encounter_s float64 s | interpolated time the head reached the near edge
+speed_m_s float64 m/s | horizontal CoM speed v over the 4 frames before the encounter
+v0_m_s float64 m/s | approach speed v cos(theta0)
+beta0_deg float64 deg | initial pitch
+omega0_deg_s float64 deg/s | initial pitch rate (head at the edge until the CoM passes it)
+alpha0_deg float64 deg | initial yaw
+theta0_deg float64 deg | angle of incidence |alpha0|
+gamma0_deg float64 deg | initial roll
+froude float64 - | Froude number v0 / sqrt(g z_hip)
+heading_minus_yaw_deg float64 deg | velocity heading minus body yaw before the encounter
+up_to_forward float64 - | upward-to-forward CoM speed ratio before the encounter
+head_bridged bool - | head reached the far edge before falling below the surface
+traversed bool - | CoM reached the far side without touching the gap floor
+grip_failure bool - | head bridged but the body fell
+outcome string - | traversed or fell
+max_reach_m float64 m | head reach past the near edge before it fell below the surface
+max_reach_bl float64 BL | max_reach_m in body lengths
+template_d_m float64 m | template's maximal traversable gap length for the same start
+template_d_bl float64 BL | template_d_m in body lengths
+template_traversed bool - | the template predicts traversal (d > L)
+"""))
+
 TRUTH_TRIAL = TableSchema("truth_trial", "simulated trial (studio ground truth)", _cols("""
 trial string - | trial name
 preset string - | studio preset (animal, robot)
@@ -244,8 +289,8 @@ visible bool - | all corners inside the image, printed face toward the camera, n
 
 TABLES: dict[str, TableSchema] = {
     s.name: s
-    for s in (CAMERAS, CALIBRATION, DETECTIONS, POSES, BODY, TRUTH_TRIAL, TRUTH_BODY,
-              TRUTH_TAGS, TRUTH_CORNERS)
+    for s in (CAMERAS, CALIBRATION, DETECTIONS, POSES, BODY, KINEMATICS, TRIAL, TRUTH_TRIAL,
+              TRUTH_BODY, TRUTH_TAGS, TRUTH_CORNERS)
 }
 
 

@@ -42,6 +42,8 @@ class TrialResult:
     poses: pd.DataFrame
     body: pd.DataFrame
     warnings: list[str] = field(default_factory=list)
+    kinematics: pd.DataFrame | None = None
+    trial: pd.DataFrame | None = None
 
 
 def check_inputs(videos: Sequence[Path], cameras: Sequence[Camera],
@@ -101,8 +103,14 @@ def _pose_row(frame: int, fps: float, pose: TagPose | None, config: PipelineConf
 
 def reconstruct_trial(videos: Sequence[str | Path], cameras: Sequence[Camera],
                       config: PipelineConfig, *, jobs: int | None = None,
-                      progress: Callable[[int, int], None] | None = None) -> TrialResult:
-    """Detect, then estimate every tag's and the body's pose in every trial frame."""
+                      progress: Callable[[int, int], None] | None = None,
+                      gap_length_m: float | None = None, trial_name: str = "trial",
+                      ) -> TrialResult:
+    """Detect, then estimate every tag's and the body's pose in every trial frame.
+
+    With ``gap_length_m`` (``inf`` for a cliff) the kinematics and the trial's
+    classification are computed too (:mod:`gaptrack.kinematics`).
+    """
     videos = [Path(v) for v in videos]
     by_camera, warnings = check_inputs(videos, cameras, config)
     calibrated = {c.name: c for c in cameras if c.name in by_camera}
@@ -157,8 +165,17 @@ def reconstruct_trial(videos: Sequence[str | Path], cameras: Sequence[Camera],
                                     "n_cameras": 0 if bpose is None else bpose.n_cameras}))
     if not any(r.get("_p") is not None for r in body_rows):
         warnings.append(f"the body's tag(s) {body.tag_ids} were never seen")
-    return TrialResult(detections, _poses_frame(tag_rows), _body_frame(body_rows, body),
-                       warnings)
+    body_table = _body_frame(body_rows, body)
+    kin = trial = None
+    if gap_length_m is not None:
+        from gaptrack.kinematics import ClassifyOptions, classify_trial, kinematics
+
+        kin = kinematics(body_table, config.fps)
+        trial = classify_trial(body_table, trial=trial_name, fps=config.fps, model=body,
+                               gap_length_m=gap_length_m, gap_depth_m=config.track.gap_depth_m,
+                               track_width_m=config.track.width_m,
+                               options=ClassifyOptions.from_table(dict(config.classify)))
+    return TrialResult(detections, _poses_frame(tag_rows), body_table, warnings, kin, trial)
 
 
 def _poses_frame(rows: list[dict]) -> pd.DataFrame:

@@ -12,13 +12,15 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import pandas as pd
+
 from gaptrack.calibration.calibrate import calibrate_images, read_calibration, write_calibration
 from gaptrack.calibration.objects import load_object
 from gaptrack.config import PipelineConfig
 from gaptrack.errors import ConfigError, GaptrackError
 from gaptrack.geometry.camera import Camera
 from gaptrack.io.atomic import check_writable
-from gaptrack.io.tables import BODY, DETECTIONS, POSES, write_table
+from gaptrack.io.tables import BODY, DETECTIONS, KINEMATICS, POSES, TRIAL, write_table
 from gaptrack.reconstruct.run import TrialResult, reconstruct_trial
 
 
@@ -49,6 +51,10 @@ def write_trial(result: TrialResult, folder: Path, *, force: bool) -> None:
     write_table(result.detections, folder / "detections.parquet", DETECTIONS, force=force)
     write_table(result.poses, folder / "poses.parquet", POSES, force=force)
     write_table(result.body, folder / "body.parquet", BODY, force=force)
+    if result.kinematics is not None:
+        write_table(result.kinematics, folder / "kinematics.parquet", KINEMATICS, force=force)
+    if result.trial is not None:
+        write_table(result.trial, folder / "trial.parquet", TRIAL, force=force)
 
 
 def reconstruct_session(config: PipelineConfig, out: Path, *,
@@ -65,19 +71,32 @@ def reconstruct_session(config: PipelineConfig, out: Path, *,
             check_writable(out / trial.name / f"{name}.parquet", force=force)
     cameras = (read_calibration(calibration) if calibration is not None
                else session_calibration(config, out, force=force))
-    statuses = []
+    statuses, rows = [], []
     for trial in config.trials:
         videos = [trial.folder / f"{c}.mp4" for c in config.cameras]
         missing = [v for v in videos if not v.exists()]
         try:
             if missing:
                 raise ConfigError(f"missing video(s): {', '.join(str(m) for m in missing)}")
+            gap = trial.gap_length_m if trial.gap_length_m == trial.gap_length_m else None
             result = reconstruct_trial(
                 [v for v in videos if v.exists()], cameras, config, jobs=jobs,
                 progress=None if progress is None else (
-                    lambda d, t, name=trial.name: progress(name, d, t)))
+                    lambda d, t, name=trial.name: progress(name, d, t)),
+                gap_length_m=gap, trial_name=trial.name)
             write_trial(result, out / trial.name, force=force)
-            statuses.append(TrialStatus(trial.name, "ok", "; ".join(result.warnings)))
+            if result.trial is not None:
+                rows.append(result.trial)
+                row = result.trial.iloc[0]
+                summary = (f"{row.outcome}, head bridged: {row.head_bridged}"
+                           if row.status == "ok" else f"rejected: {row.reason}")
+            else:
+                summary = "no gap length: kinematics and outcome skipped"
+            statuses.append(TrialStatus(trial.name, "ok", "; ".join([summary,
+                                                                      *result.warnings])))
         except GaptrackError as err:
             statuses.append(TrialStatus(trial.name, "error", str(err)))
+    if rows:
+        write_table(pd.concat(rows, ignore_index=True), out / "trials.parquet", TRIAL,
+                    force=True)
     return statuses

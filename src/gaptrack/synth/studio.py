@@ -116,6 +116,22 @@ def _shutter_times(motion: Motion, t: float, cameras: Sequence[Camera], preset: 
     return t + (np.linspace(-half, half, n) if n > 1 else np.zeros(1))
 
 
+def truth_body_frame(motion: Motion, times: NDArray) -> pd.DataFrame:
+    """The ``truth_body`` table of a motion sampled at ``times`` (one row per frame)."""
+    R, com = motion.pose(times)
+    head = com + R @ motion.body.head_offset
+    yaw, pitch, roll = matrix_to_euler(R)
+    q = quaternion(R)
+    return pd.DataFrame({
+        "frame": np.arange(len(times)), "time_s": times,
+        "com_x_m": com[:, 0], "com_y_m": com[:, 1], "com_z_m": com[:, 2],
+        "head_x_m": head[:, 0], "head_y_m": head[:, 1], "head_z_m": head[:, 2],
+        "yaw_deg": np.degrees(yaw), "pitch_deg": np.degrees(pitch), "roll_deg": np.degrees(roll),
+        "qw": q[:, 0], "qx": q[:, 1], "qy": q[:, 2], "qz": q[:, 3],
+        "phase": [PHASES[i] for i in motion.phase_at(times)],
+    })
+
+
 def render_trial(preset: StudioPreset, spec: TrialSpec, out: Path, name: str,
                  cameras: Sequence[Camera], settings: RenderSettings,
                  progress: Progress | None = None, force: bool = False) -> Motion:
@@ -171,17 +187,8 @@ def _corner_row(camera: str, frame: int, tag_id: int, uv: NDArray, visible: bool
 def _write_trial_truth(folder: Path, name, preset, spec, motion, times, R_all, com_all,
                        tag_centres, corner_rows, force) -> None:
     body = preset.body
-    head = com_all + R_all @ body.head_offset
-    yaw, pitch, roll = matrix_to_euler(R_all)
+    body_df = truth_body_frame(motion, times)
     q = quaternion(R_all)
-    body_df = pd.DataFrame({
-        "frame": np.arange(len(times)), "time_s": times,
-        "com_x_m": com_all[:, 0], "com_y_m": com_all[:, 1], "com_z_m": com_all[:, 2],
-        "head_x_m": head[:, 0], "head_y_m": head[:, 1], "head_z_m": head[:, 2],
-        "yaw_deg": np.degrees(yaw), "pitch_deg": np.degrees(pitch), "roll_deg": np.degrees(roll),
-        "qw": q[:, 0], "qx": q[:, 1], "qy": q[:, 2], "qz": q[:, 3],
-        "phase": [PHASES[i] for i in motion.phase_at(times)],
-    })
     tags_df = pd.DataFrame({
         "frame": np.arange(len(times)), "tag_id": body.tag_id, "size_m": body.tag_size_m,
         "x_m": tag_centres[:, 0], "y_m": tag_centres[:, 1], "z_m": tag_centres[:, 2],
@@ -284,7 +291,9 @@ def body_toml(preset: StudioPreset) -> list[str]:
         lines.append(f"inertia_kg_m2 = {tb.inertia_kg_m2}")
     head = ", ".join(f"{v}" for v in body.head_offset)
     offset = ", ".join(f"{v}" for v in body.tag_offset_m)
-    return [*lines, f"head_m = [{head}]", "", "[[body.tags]]", f"id = {body.tag_id}",
+    box = ", ".join(f"{v}" for v in (body.length_m, body.width_m, body.thickness_m))
+    return [*lines, f"head_m = [{head}]", f"box_m = [{box}]", "", "[[body.tags]]",
+            f"id = {body.tag_id}",
             f"size_m = {body.tag_size_m}", f"position_m = [{offset}]", ""]
 
 

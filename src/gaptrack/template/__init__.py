@@ -8,4 +8,7 @@ from gaptrack.template.model import (
     simulate,
 )
 
-__all__ = ["PRESETS", "TemplateBody", "TemplateResult", "max_gap", "simulate"]
+from gaptrack.template.sweep import SweepResult, case_summary, froude_grid, plot_sweep
+
+__all__ = ["PRESETS", "SweepResult", "TemplateBody", "TemplateResult", "case_summary",
+           "froude_grid", "max_gap", "plot_sweep", "simulate"]

@@ -31,6 +31,7 @@ depend on ``jobs``. During phase 1 the reported CoM height is ``z_hip + (b / 2) 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from itertools import pairwise
@@ -148,10 +149,14 @@ def _check_run(dt: float, t_max: float, fall: str, jobs: int) -> None:
 
 
 # Conditions integrated together: large enough for numpy's per-call overhead (and the
-# few slow conditions of each chunk) not to matter, small enough to stay in cache.
+# few slow conditions of each chunk) not to matter; the fastest of 2^11 ... 2^20 on the
+# 2-core development machine, and a unit of work for the worker processes.
 CHUNK = 65536
 # A phase's arrays are compacted once this fraction of their rows has left the phase.
 _COMPACT = 0.25
+
+
+Array = NDArray[np.float64]
 
 
 class _Phase:
@@ -162,16 +167,15 @@ class _Phase:
     """
 
     def __init__(self, names: tuple[str, ...], capacity: int):
-        self.names = names
         self.cols = {k: np.empty(capacity) for k in names}
         self.idx = np.empty(capacity, dtype=np.intp)
         self.n = 0
         self.parked = 0
 
-    def view(self, name: str) -> NDArray[np.float64]:
+    def view(self, name: str) -> Array:
         return self.cols[name][: self.n]
 
-    def append(self, idx: NDArray[np.intp], **cols: NDArray[np.float64]) -> None:
+    def append(self, idx: NDArray[np.intp], **cols: Array | float) -> None:
         m, k = self.n, self.n + idx.size
         self.idx[m:k] = idx
         for name, values in cols.items():
@@ -197,7 +201,9 @@ class _Phase:
         self.n, self.parked = keep.size, 0
 
 
-def _fall_times(body, v0, beta0, omega0, theta0, dt, n_steps, fall, record=None):
+def _fall_times(body: TemplateBody, v0: Array, beta0: Array, omega0: Array, theta0: Array,
+                dt: float, n_steps: int, fall: str,
+                record: Callable[[Array], None] | None = None) -> Array:
     """Head-landing times (s, NaN if beyond ``n_steps``) of flat initial conditions.
 
     The explicit Euler scheme of the module docstring, with the conditions of each phase
@@ -271,7 +277,8 @@ def _fall_times(body, v0, beta0, omega0, theta0, dt, n_steps, fall, record=None)
     return t_fall
 
 
-def _land(phase: _Phase, new_head, t, dt, t_fall, **parked: float) -> None:
+def _land(phase: _Phase, new_head: Array, t: float, dt: float, t_fall: Array,
+          **parked: float) -> None:
     """Store the head-landing time of rows whose head reached the surface; park them."""
     head = phase.view("head")
     rows = np.flatnonzero(new_head <= 0)
@@ -283,7 +290,7 @@ def _land(phase: _Phase, new_head, t, dt, t_fall, **parked: float) -> None:
     head[:] = new_head
 
 
-def _snapshot(p1: _Phase, p2: _Phase, n: int, z_hip: float, half_b: float):
+def _snapshot(p1: _Phase, p2: _Phase, n: int, z_hip: float, half_b: float) -> Array:
     snap = np.full((4, n), np.nan)
     for phase in (p1, p2):
         live = np.flatnonzero(phase.idx[: phase.n] >= 0)
@@ -293,7 +300,8 @@ def _snapshot(p1: _Phase, p2: _Phase, n: int, z_hip: float, half_b: float):
     return snap
 
 
-def _fall_times_chunked(body, v0, beta0, omega0, theta0, dt, n_steps, fall, chunk):
+def _fall_times_chunked(body: TemplateBody, v0: Array, beta0: Array, omega0: Array,
+                        theta0: Array, dt: float, n_steps: int, fall: str, chunk: int) -> Array:
     """:func:`_fall_times` over consecutive chunks of ``chunk`` conditions."""
     out = np.empty(v0.size)
     for lo in range(0, v0.size, chunk):
@@ -302,7 +310,8 @@ def _fall_times_chunked(body, v0, beta0, omega0, theta0, dt, n_steps, fall, chun
     return out
 
 
-def _fall_times_parallel(body, v0, beta0, omega0, theta0, dt, n_steps, fall, jobs):
+def _fall_times_parallel(body: TemplateBody, v0: Array, beta0: Array, omega0: Array,
+                         theta0: Array, dt: float, n_steps: int, fall: str, jobs: int) -> Array:
     """Split whole chunks across ``jobs`` worker processes; identical to ``jobs=1``."""
     chunk = CHUNK
     n_chunks = -(-v0.size // chunk)

@@ -1,0 +1,152 @@
+"""Per-frame kinematics and the initial conditions at the gap (paper section 2.5).
+
+Definitions (track frame, SI inside, degrees only in column names):
+
+* Velocities are central differences of the per-frame CoM position (``np.gradient``:
+  ``(x[k+1] - x[k-1]) / 2 dt``, one-sided at the ends and next to missing frames), pitch
+  rate likewise from the unwrapped pitch. Speed ``v`` is the horizontal CoM speed
+  ``hypot(vx, vy)``; the heading is ``atan2(vy, vx)``.
+* "All metrics averaged over 4 frames": every series in ``kinematics.parquet`` is a
+  4-frame moving mean of the raw per-frame values over frames ``k-2 .. k+1``, i.e. centred
+  half a frame before frame ``k``; a window with a missing frame is NaN (gaps are never
+  bridged by interpolation).
+* Gap encounter: the first frame ``k_e`` whose head position ``x`` has reached the near
+  edge (``head_x >= 0``). Initial values average the raw values of the 4 frames immediately
+  before it (``k_e-4 .. k_e-1``), except the pitch rate ``omega0``, averaged over the
+  frames from the head reaching the near edge until the CoM passes it
+  (``k_e .. k_c - 1`` with ``k_c`` the first frame with ``com_x >= 0``).
+* ``theta0 = |alpha0|`` (angle of incidence, yaw taken as heading as the paper does),
+  ``v0 = v cos(theta0)``, Froude number ``Fr = v0 / sqrt(g z_hip)``; also the heading-minus-
+  yaw difference and the upward-to-forward speed ratio ``vz / vx`` over the same 4 frames.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+from numpy.typing import NDArray
+
+from gaptrack.io.tables import KINEMATICS
+from gaptrack.template.model import G
+
+WINDOW = 4
+"""Frames averaged for every metric (the paper's 4-frame average)."""
+
+
+def _gradient(values: NDArray, dt: float) -> NDArray:
+    """Central differences that never reach across a missing (NaN) frame."""
+    values = np.asarray(values, dtype=float)
+    ok = np.isfinite(values)
+    prev_ok = np.r_[False, ok[:-1]] & ok
+    next_ok = np.r_[ok[1:], False] & ok
+    lo = np.where(prev_ok, np.roll(values, 1), values)
+    hi = np.where(next_ok, np.roll(values, -1), values)
+    span = (prev_ok.astype(int) + next_ok.astype(int)) * dt
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = (hi - lo) / span
+    out[~ok | (span == 0)] = np.nan
+    return out
+
+
+def _moving_mean(values: NDArray, window: int = WINDOW) -> NDArray:
+    """Mean over frames ``k - window/2 .. k + window/2 - 1``; NaN if any is missing."""
+    values = np.asarray(values, dtype=float)
+    out = np.full(len(values), np.nan)
+    if len(values) >= window:
+        half = window // 2
+        means = np.lib.stride_tricks.sliding_window_view(values, window).mean(axis=1)
+        out[half: half + len(means)] = means
+    return out
+
+
+def raw_series(body: pd.DataFrame, fps: float) -> dict[str, NDArray]:
+    """Unsmoothed per-frame quantities from a ``body`` table (one row per frame)."""
+    dt = 1.0 / fps
+    com = body[["com_x_m", "com_y_m", "com_z_m"]].to_numpy(dtype=float)
+    vx, vy, vz = (_gradient(com[:, k], dt) for k in range(3))
+    pitch = np.radians(body["pitch_deg"].to_numpy(dtype=float))
+    yaw = np.radians(body["yaw_deg"].to_numpy(dtype=float))
+    roll = np.radians(body["roll_deg"].to_numpy(dtype=float))
+    finite = np.isfinite(pitch)
+    unwrapped = pitch.copy()
+    unwrapped[finite] = np.unwrap(pitch[finite])
+    return {"vx": vx, "vy": vy, "vz": vz, "speed": np.hypot(vx, vy),
+            "heading": np.arctan2(vy, vx), "pitch": pitch, "omega": _gradient(unwrapped, dt),
+            "yaw": yaw, "roll": roll, "com_x": com[:, 0], "com_z": com[:, 2],
+            "head_x": body["head_x_m"].to_numpy(dtype=float),
+            "head_z": body["head_z_m"].to_numpy(dtype=float)}
+
+
+def kinematics(body: pd.DataFrame, fps: float) -> pd.DataFrame:
+    """The ``kinematics`` table: 4-frame averaged series per frame."""
+    raw = raw_series(body, fps)
+    cols = {
+        "frame": body["frame"].to_numpy(), "time_s": body["time_s"].to_numpy(),
+        "speed_m_s": raw["speed"], "vertical_speed_m_s": raw["vz"],
+        "pitch_deg": np.degrees(raw["pitch"]), "pitch_rate_deg_s": np.degrees(raw["omega"]),
+        "yaw_deg": np.degrees(raw["yaw"]), "roll_deg": np.degrees(raw["roll"]),
+        "heading_deg": np.degrees(raw["heading"]), "com_x_m": raw["com_x"],
+        "com_z_m": raw["com_z"], "head_x_m": raw["head_x"], "head_z_m": raw["head_z"],
+    }
+    for name in list(cols)[2:]:
+        cols[name] = _moving_mean(np.asarray(cols[name], dtype=float))
+    return pd.DataFrame(cols)[KINEMATICS.names]
+
+
+@dataclass(frozen=True)
+class InitialConditions:
+    """State at the gap encounter (SI units, radians); NaN where not measurable."""
+
+    encounter_frame: int
+    t_encounter_s: float
+    speed: float
+    v0: float
+    beta0: float
+    omega0: float
+    alpha0: float
+    theta0: float
+    gamma0: float
+    froude: float
+    heading_minus_yaw: float
+    up_to_forward: float
+    n_omega_frames: int
+
+
+def initial_conditions(body: pd.DataFrame, fps: float, hip_height_m: float
+                       ) -> InitialConditions | None:
+    """Initial conditions at the gap (module docstring), or None if the head never
+    reaches the near edge with 4 tracked frames before it."""
+    raw = raw_series(body, fps)
+    head_x, com_x = raw["head_x"], raw["com_x"]
+    reached = np.flatnonzero(np.nan_to_num(head_x, nan=-np.inf) >= 0.0)
+    if reached.size == 0 or reached[0] < WINDOW:
+        return None
+    k_e = int(reached[0])
+    window = slice(k_e - WINDOW, k_e)
+    if not np.isfinite(head_x[window]).all():
+        return None
+
+    def mean(key: str) -> float:
+        return float(np.mean(raw[key][window]))
+
+    passed = np.flatnonzero(np.nan_to_num(com_x, nan=-np.inf) >= 0.0)
+    k_c = int(passed[passed >= k_e][0]) if np.any(passed >= k_e) else len(com_x)
+    omega = raw["omega"][k_e:max(k_c, k_e + 1)]
+    omega = omega[np.isfinite(omega)]
+    alpha0 = float(np.angle(np.mean(np.exp(1j * raw["yaw"][window]))))
+    theta0 = abs(alpha0)
+    speed = mean("speed")
+    v0 = speed * np.cos(theta0)
+    heading = float(np.angle(np.mean(np.exp(1j * raw["heading"][window]))))
+    t_prev, t_next = body["time_s"].iloc[k_e - 1], body["time_s"].iloc[k_e]
+    x_prev, x_next = head_x[k_e - 1], head_x[k_e]
+    t_enc = float(t_prev + (t_next - t_prev) * (-x_prev) / (x_next - x_prev)
+                  if x_next != x_prev else t_next)
+    return InitialConditions(
+        k_e, t_enc, speed, float(v0), mean("pitch"),
+        float(omega.mean()) if omega.size else float("nan"), alpha0, theta0, mean("roll"),
+        float(v0 / np.sqrt(G * hip_height_m)),
+        float(np.angle(np.exp(1j * (heading - alpha0)))),
+        float(np.mean(raw["vz"][window]) / np.mean(raw["vx"][window])), int(omega.size))

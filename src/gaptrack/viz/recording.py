@@ -1,0 +1,583 @@
+"""Rerun recordings (``.rrd``) of a reconstructed trial or of a whole session.
+
+Everything 3-D is drawn in the **track frame** (z up, x across the gap, origin on the near
+edge; docs/conventions.md): the cameras, calibrated in the calibration frame, are moved
+into it with the config's ``[track]`` placement (``X_cal = R X_track + origin``). Per-frame
+data go in with :func:`rerun.send_columns`, one call per entity, on two timelines:
+``frame`` (trial frame, a sequence) and ``time`` (seconds, a duration). Every per-frame
+entity has one row per trial frame; a frame without data is an empty row, so nothing
+stale stays on screen.
+
+Image overlays are in rerun's pixel coordinates, where the *corner* of the top-left pixel
+is (0, 0); gaptrack puts pixel *centres* at integers, so overlays (and the pinhole's
+principal point) are shifted by half a pixel. The pinhole has no lens distortion: 2-D
+overlays are projected with the full lens model, so they match the video exactly, while
+the 3-D frustum is the undistorted pinhole.
+
+Entity paths are listed in docs/viewer.md.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from fractions import Fraction
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import pandas as pd
+import rerun as rr
+import rerun.blueprint as rrb
+from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
+
+from gaptrack.config import PipelineConfig
+from gaptrack.errors import InputError
+from gaptrack.geometry.camera import Camera
+from gaptrack.geometry.rotations import euler_to_matrix
+
+APPLICATION_ID = "gaptrack"
+HALF_PIXEL = 0.5  # gaptrack pixel centres (integers) -> rerun pixel centres (+0.5)
+
+OUTCOME_COLOURS = {"traversed": (40, 170, 80), "fell": (215, 50, 40)}
+OTHER_OUTCOME_COLOUR = (150, 150, 150)
+SURFACE_COLOUR = (190, 170, 140)
+FLOOR_COLOUR = (120, 105, 90)
+BODY_TAG_COLOUR = (60, 220, 60)
+OTHER_TAG_COLOUR = (255, 170, 0)
+REPROJECTION_COLOUR = (255, 0, 255)
+COM_COLOUR = (30, 120, 255)
+HEAD_COLOUR = (255, 60, 60)
+TEMPLATE_COLOUR = (255, 200, 0)
+
+# name -> (entity under plots/, label, colour, candidate kinematics columns)
+SERIES = {
+    "speed": ("speed (m/s)", (30, 120, 255), ("speed_m_s", "com_speed_m_s", "v_m_s")),
+    "pitch": ("pitch (deg)", (230, 120, 20), ("pitch_deg",)),
+    "pitch_rate": ("pitch rate (deg/s)", (170, 60, 200), ("pitch_rate_deg_s", "omega_deg_s")),
+    "head_height": ("head height (m)", (215, 50, 40), ("head_z_m", "head_height_m")),
+}
+
+
+class TrialTables(Protocol):
+    """What :func:`write_recording` reads from a trial (a ``TrialResult`` has it)."""
+
+    detections: pd.DataFrame
+    poses: pd.DataFrame
+    body: pd.DataFrame
+
+
+# --------------------------------------------------------------------------- geometry
+
+
+def camera_in_track(camera: Camera, config: PipelineConfig
+                    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Camera-to-track rotation and camera centre in the track frame.
+
+    Returns
+    -------
+    R_track_from_cam : ndarray, shape (3, 3)
+    centre : ndarray, shape (3,)
+    """
+    R_cam_from_track = camera.R @ config.track.R
+    return R_cam_from_track.T, config.track.to_track(camera.centre)
+
+
+def track_boxes(config: PipelineConfig, gap_length_m: float | None, *,
+                near_length_m: float, far_length_m: float) -> rr.Boxes3D:
+    """The track's near and far surfaces and the gap floor, as solid boxes.
+
+    ``gap_length_m`` is ``inf`` for a cliff (no far side) and ``None`` when unknown (only
+    the near side is drawn). The surfaces are blocks reaching down to the gap floor (or
+    thin slabs when the config gives no gap depth).
+    """
+    width = config.track.width_m
+    depth = config.track.gap_depth_m
+    slab = depth if math.isfinite(depth) else 0.01
+    mins = [(-near_length_m, -width / 2, -slab)]
+    sizes = [(near_length_m, width, slab)]
+    labels = ["near side"]
+    colours = [SURFACE_COLOUR]
+    if gap_length_m is not None and math.isfinite(depth):
+        floor_length = gap_length_m if math.isfinite(gap_length_m) else far_length_m
+        mins.append((0.0, -width / 2, -depth - 0.005))
+        sizes.append((floor_length, width, 0.005))
+        labels.append("gap floor" if math.isfinite(gap_length_m) else "cliff floor")
+        colours.append(FLOOR_COLOUR)
+    if gap_length_m is not None and math.isfinite(gap_length_m):
+        mins.append((gap_length_m, -width / 2, -slab))
+        sizes.append((far_length_m, width, slab))
+        labels.append("far side")
+        colours.append(SURFACE_COLOUR)
+    return rr.Boxes3D(mins=mins, sizes=sizes, labels=labels, colors=colours,
+                      fill_mode=rr.components.FillMode.Solid, show_labels=False)
+
+
+def body_rotations(body: pd.DataFrame) -> NDArray[np.float64]:
+    """Body-to-track rotations (n, 3, 3) from the body table's Euler angles (NaN kept)."""
+    return euler_to_matrix(np.radians(body.yaw_deg.to_numpy(float)),
+                           np.radians(body.pitch_deg.to_numpy(float)),
+                           np.radians(body.roll_deg.to_numpy(float)))
+
+
+def body_extent(config: PipelineConfig) -> NDArray[np.float64]:
+    """Half-sizes and centre of the box drawn for the body, in the body frame.
+
+    The shape cloud's bounding box when the body has one, else the body length with the
+    proportions of a cockroach (width 0.45, thickness 0.14 body lengths).
+
+    Returns
+    -------
+    ndarray, shape (2, 3)
+        Half-sizes, then the box centre.
+    """
+    shape = config.body.shape
+    if shape is not None:
+        lo, hi = shape.min(axis=0), shape.max(axis=0)
+        return np.stack([(hi - lo) / 2, (hi + lo) / 2])
+    b = config.body.template.length_m
+    return np.array([[b / 2, 0.225 * b, 0.07 * b], [0.0, 0.0, 0.0]])
+
+
+def _strips_closed(corners: NDArray) -> NDArray:
+    """Corner quads (n, 4, 2) as closed strips (n, 5, 2)."""
+    return np.concatenate([corners, corners[:, :1]], axis=1)
+
+
+def _lengths(frames: NDArray, n_frames: int) -> NDArray[np.int64]:
+    """Instances per trial frame 0..n_frames-1 (``frames`` sorted, in range)."""
+    return np.bincount(frames.astype(np.int64), minlength=n_frames)[:n_frames]
+
+
+# --------------------------------------------------------------------------- video
+
+
+def _video_bytes(path: Path, fps: float, workdir: Path) -> bytes:
+    """The MP4's bytes when it holds H.264, else an H.264 re-encoding of it."""
+    import av
+
+    try:
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            if stream.codec_context.name == "h264" and "mp4" in container.format.name:
+                return path.read_bytes()
+            out_path = workdir / f"{path.stem}.mp4"
+            with av.open(str(out_path), mode="w", format="mp4") as out:
+                encoder = out.add_stream("libx264", rate=Fraction(fps).limit_denominator(1000))
+                encoder.width, encoder.height = stream.width, stream.height
+                encoder.pix_fmt = "yuv420p"
+                encoder.options = {"crf": "18", "preset": "fast"}
+                for frame in container.decode(stream):
+                    out.mux(encoder.encode(frame.reformat(format="yuv420p")))
+                out.mux(encoder.encode())
+    except (av.FFmpegError, IndexError) as err:
+        raise InputError(f"cannot read the video for the recording ({err})", path=path) from err
+    return out_path.read_bytes()
+
+
+# --------------------------------------------------------------------------- logging
+
+
+def _time_index(frames: NDArray, fps: float) -> list[rr.TimeColumn]:
+    frames = np.asarray(frames, dtype=np.int64)
+    return [rr.TimeColumn("frame", sequence=frames),
+            rr.TimeColumn("time", duration=frames / fps)]
+
+
+def _log_cameras(rec: rr.RecordingStream, cameras: Sequence[Camera],
+                 config: PipelineConfig, plane_m: float) -> None:
+    for cam in cameras:
+        R, centre = camera_in_track(cam, config)
+        entity = f"world/cameras/{cam.name}"
+        K = cam.K.copy()
+        K[:2, 2] += HALF_PIXEL
+        rec.log(entity, rr.Transform3D(translation=centre, mat3x3=R), static=True)
+        rec.log(entity, rr.Pinhole(image_from_camera=K, resolution=[cam.width, cam.height],
+                                   image_plane_distance=plane_m), static=True)
+
+
+def _log_video(rec: rr.RecordingStream, camera: str, path: Path, config: PipelineConfig,
+               n_frames: int, workdir: Path) -> None:
+    entity = f"world/cameras/{camera}/video"
+    asset = rr.AssetVideo(contents=_video_bytes(Path(path), config.fps, workdir),
+                          media_type="video/mp4")
+    rec.log(entity, asset, static=True)
+    stamps = np.asarray(asset.read_frame_timestamps_nanos(), dtype=np.int64)
+    offset = config.offset(camera)
+    trial_frames = np.arange(len(stamps)) - offset
+    keep = (trial_frames >= 0) & (trial_frames < n_frames)
+    rec.send_columns(entity, indexes=_time_index(trial_frames[keep], config.fps),
+                     columns=rr.VideoFrameReference.columns_nanos(stamps[keep]))
+
+
+def _log_detections(rec: rr.RecordingStream, camera: str, detections: pd.DataFrame,
+                    config: PipelineConfig, frames: NDArray) -> None:
+    det = detections[detections.camera == camera]
+    trial_frame = det.frame.to_numpy(np.int64) - config.offset(camera)
+    keep = (trial_frame >= 0) & (trial_frame < len(frames))
+    det, trial_frame = det[keep], trial_frame[keep]
+    order = np.argsort(trial_frame, kind="stable")
+    det, trial_frame = det.iloc[order], trial_frame[order]
+    corners = det[[f"{a}{i}" for i in range(4) for a in "uv"]].to_numpy(float)
+    strips = _strips_closed(corners.reshape(-1, 4, 2) + HALF_PIXEL)
+    ids = det.tag_id.to_numpy(np.int64)
+    colours = np.where(np.isin(ids, config.body.tag_ids)[:, None],
+                       np.array(BODY_TAG_COLOUR), np.array(OTHER_TAG_COLOUR)).astype(np.uint8)
+    columns = rr.LineStrips2D.columns(strips=strips, labels=[str(i) for i in ids],
+                                      colors=colours, radii=[-1.5] * len(ids))
+    rec.send_columns(f"world/cameras/{camera}/detections", indexes=_time_index(frames, config.fps),
+                     columns=columns.partition(_lengths(trial_frame, len(frames))))
+
+
+def _log_reprojection(rec: rr.RecordingStream, cam: Camera, config: PipelineConfig,
+                      frames: NDArray, R: NDArray, com: NDArray, head: NDArray,
+                      valid: NDArray) -> None:
+    """The body pose's tag outlines and its CoM-head axis, projected through the lens."""
+    tags = np.stack([t.corners() for t in config.body.tags])            # (T, 4, 3)
+    tags_track = np.einsum("fij,tkj->ftki", R[valid], tags) + com[valid, None, None]
+    axis_track = np.stack([com[valid], head[valid]], axis=1)          # (F, 2, 3)
+    track = config.track
+
+    def project(points: NDArray) -> NDArray:
+        return cam.project(points @ track.R.T + track.origin) + HALF_PIXEL
+
+    outlines = project(tags_track)                                      # (F, T, 4, 2)
+    axes = project(axis_track)                                          # (F, 2, 2)
+    strips: list[NDArray] = []
+    counts = np.zeros(len(frames), dtype=np.int64)
+    for k, f in enumerate(np.flatnonzero(valid)):
+        frame_strips = [s for s in _strips_closed(outlines[k]) if np.isfinite(s).all()]
+        if np.isfinite(axes[k]).all():
+            frame_strips.append(axes[k])
+        strips += frame_strips
+        counts[f] = len(frame_strips)
+    columns = rr.LineStrips2D.columns(strips=strips, colors=[REPROJECTION_COLOUR] * len(strips),
+                                      radii=[-1.0] * len(strips))
+    rec.send_columns(f"world/cameras/{cam.name}/reprojection",
+                     indexes=_time_index(frames, config.fps), columns=columns.partition(counts))
+
+
+def _log_points(rec: rr.RecordingStream, entity: str, frames: NDArray, xyz: NDArray,
+                valid: NDArray, colour: tuple[int, int, int], radius: float, fps: float,
+                label: str) -> None:
+    n = int(valid.sum())
+    columns = rr.Points3D.columns(positions=xyz[valid], colors=[colour] * n, radii=[radius] * n,
+                                  labels=[label] * n)
+    rec.send_columns(entity, indexes=_time_index(frames, fps),
+                     columns=columns.partition(valid.astype(np.int64)))
+
+
+def _path_strips(xyz: NDArray) -> list[NDArray]:
+    """A trajectory as line strips, broken where it is NaN."""
+    finite = np.isfinite(xyz).all(axis=1)
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], finite.astype(np.int8), [0]])))
+    return [xyz[a:b] for a, b in zip(edges[::2], edges[1::2], strict=True) if b - a >= 2]
+
+
+def _log_body(rec: rr.RecordingStream, config: PipelineConfig, frames: NDArray, R: NDArray,
+              com: NDArray, head: NDArray, valid: NDArray) -> None:
+    fps = config.fps
+    b = config.body.template.length_m
+    index = _time_index(frames[valid], fps)
+    rec.send_columns("world/body", indexes=index,
+                     columns=rr.Transform3D.columns(translation=com[valid], mat3x3=R[valid]))
+    # shape and axes are per frame (empty without a pose), so a lost body disappears
+    counts = valid.astype(np.int64)
+    n = int(counts.sum())
+    half, centre = body_extent(config)
+    shape = rr.Boxes3D.columns(half_sizes=[half] * n, centers=[centre] * n,
+                               colors=[(90, 160, 230)] * n)
+    rec.send_columns("world/body/shape", indexes=_time_index(frames, fps),
+                     columns=shape.partition(counts))
+    axes = rr.Arrows3D.columns(vectors=np.tile(0.6 * b * np.eye(3), (n, 1)),
+                               colors=np.tile(np.array([[255, 0, 0], [0, 200, 0], [0, 80, 255]],
+                                                       dtype=np.uint8), (n, 1)))
+    rec.send_columns("world/body/axes", indexes=_time_index(frames, fps),
+                     columns=axes.partition(3 * counts))
+    _log_points(rec, "world/com", frames, com, valid, COM_COLOUR, 0.03 * b, fps, "CoM")
+    _log_points(rec, "world/head", frames, head, valid, HEAD_COLOUR, 0.03 * b, fps, "head")
+    for name, xyz, colour in (("com", com, COM_COLOUR), ("head", head, HEAD_COLOUR)):
+        strips = _path_strips(xyz)
+        if strips:
+            rec.log(f"world/paths/{name}", rr.LineStrips3D(strips, colors=[colour] * len(strips),
+                                                           radii=[0.004 * b] * len(strips)),
+                    static=True)
+
+
+def _log_tags(rec: rr.RecordingStream, poses: pd.DataFrame, config: PipelineConfig,
+              frames: NDArray) -> None:
+    """Every tag's own pose (from the poses table) as a thin square."""
+    ok = (poses.n_cameras > 0) & np.isfinite(poses[["x_m", "y_m", "z_m"]]).all(axis=1)
+    ok &= (poses.frame >= 0) & (poses.frame < len(frames))
+    tags = poses[ok].sort_values("frame", kind="stable")
+    size = np.array([config.body.tag(int(i)).size_m for i in tags.tag_id])
+    R = euler_to_matrix(np.radians(tags.yaw_deg.to_numpy(float)),
+                        np.radians(tags.pitch_deg.to_numpy(float)),
+                        np.radians(tags.roll_deg.to_numpy(float)))
+    quats = Rotation.from_matrix(R).as_quat() if len(tags) else np.zeros((0, 4))
+    half = np.stack([size / 2, size / 2, size / 50], axis=1)
+    columns = rr.Boxes3D.columns(half_sizes=half, centers=tags[["x_m", "y_m", "z_m"]].to_numpy(),
+                                 quaternions=quats, colors=[BODY_TAG_COLOUR] * len(tags),
+                                 labels=[str(i) for i in tags.tag_id])
+    rec.send_columns("world/tags", indexes=_time_index(frames, config.fps),
+                     columns=columns.partition(_lengths(tags.frame.to_numpy(), len(frames))))
+
+
+def finite_difference_kinematics(body: pd.DataFrame) -> pd.DataFrame:
+    """Simple kinematics by central differences of the body table (no smoothing).
+
+    Speed is that of the CoM, pitch rate the derivative of ``pitch_deg``, head height is
+    ``head_z_m``; NaN where a neighbouring frame is missing.
+    """
+    t = body.time_s.to_numpy(float)
+    out = pd.DataFrame({"frame": body.frame.to_numpy(np.int64), "time_s": t})
+    if len(body) < 2:
+        out["speed_m_s"] = np.nan
+        out["pitch_rate_deg_s"] = np.nan
+    else:
+        com = body[["com_x_m", "com_y_m", "com_z_m"]].to_numpy(float)
+        out["speed_m_s"] = np.linalg.norm(np.gradient(com, t, axis=0), axis=1)
+        out["pitch_rate_deg_s"] = np.gradient(body.pitch_deg.to_numpy(float), t)
+    out["pitch_deg"] = body.pitch_deg.to_numpy(float)
+    out["head_z_m"] = body.head_z_m.to_numpy(float)
+    return out
+
+
+def _series_values(kinematics: pd.DataFrame | None, fallback: pd.DataFrame,
+                   candidates: Sequence[str], fps: float) -> tuple[NDArray, NDArray]:
+    """(frames, values) of the first candidate column found, finite values only."""
+    for table in (kinematics, fallback):
+        if table is None:
+            continue
+        for col in candidates:
+            if col in table.columns:
+                frames = (table.frame.to_numpy(np.int64) if "frame" in table.columns
+                          else np.rint(table.time_s.to_numpy(float) * fps).astype(np.int64))
+                values = table[col].to_numpy(float)
+                keep = np.isfinite(values)
+                return frames[keep], values[keep]
+    return np.zeros(0, np.int64), np.zeros(0)
+
+
+def _log_series(rec: rr.RecordingStream, body: pd.DataFrame, kinematics: pd.DataFrame | None,
+                fps: float) -> None:
+    fallback = finite_difference_kinematics(body)
+    for name, (label, colour, candidates) in SERIES.items():
+        entity = f"plots/{name}"
+        rec.log(entity, rr.SeriesLines(colors=[colour], names=[label], widths=[1.5]), static=True)
+        frames, values = _series_values(kinematics, fallback, candidates, fps)
+        rec.send_columns(entity, indexes=_time_index(frames, fps),
+                         columns=rr.Scalars.columns(scalars=values))
+
+
+def _info_markdown(trial_name: str, trial_info: Mapping[str, Any] | None,
+                   warnings: Sequence[str]) -> str:
+    lines = [f"# {trial_name}", ""]
+    if trial_info:
+        lines += ["| | |", "|---|---|"]
+        for key, value in trial_info.items():
+            shown = f"{value:.4g}" if isinstance(value, float) else str(value)
+            lines.append(f"| {key} | {shown} |")
+    else:
+        lines.append("No trial outcome or initial conditions given.")
+    if warnings:
+        lines += ["", "## Warnings", ""] + [f"* {w}" for w in warnings]
+    return "\n".join(lines) + "\n"
+
+
+def trial_blueprint(camera_names: Sequence[str]) -> rrb.Blueprint:
+    """The default layout: 3-D track and plots on the left, one image per camera right."""
+    hidden = [f"- /world/cameras/{c}/video" for c in camera_names]
+    plots = [rrb.TimeSeriesView(origin=f"plots/{name}", name=label)
+             for name, (label, _, _) in SERIES.items()]
+    cameras = [rrb.Spatial2DView(origin=f"world/cameras/{c}", name=c) for c in camera_names]
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(
+                rrb.Spatial3DView(origin="world", contents=["+ /world/**", *hidden],
+                                  name="track (3-D)"),
+                rrb.Grid(*plots, grid_columns=2),
+                row_shares=[3, 2]),
+            rrb.Vertical(*cameras, rrb.TextDocumentView(origin="trial", name="trial"),
+                         row_shares=[2] * len(cameras) + [1]),
+            column_shares=[3, 2]),
+        rrb.TimePanel(timeline="frame"),
+        collapse_panels=True)
+
+
+def _save(path: Path, blueprint: rrb.Blueprint, name: str,
+          log: Any) -> Path:
+    """Run ``log(rec, workdir)`` into a stream saved atomically at ``path``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".part.rrd", dir=path.parent)
+    os.close(fd)
+    rec = rr.RecordingStream(APPLICATION_ID)
+    try:
+        rec.save(tmp, default_blueprint=blueprint)
+        rec.send_recording_name(name)
+        with tempfile.TemporaryDirectory(dir=path.parent, prefix=".rrd-work.") as work:
+            log(rec, Path(work))
+        rec.flush()
+        rec.disconnect()
+        os.replace(tmp, path)
+    except OSError as err:
+        rec.disconnect()
+        Path(tmp).unlink(missing_ok=True)
+        raise InputError(f"cannot write the recording: {err.strerror or err}", path=path) from err
+    except BaseException:
+        rec.disconnect()
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def write_recording(path: str | Path, *, cameras: Sequence[Camera], config: PipelineConfig,
+                    videos: Mapping[str, str | Path], result: TrialTables, trial_name: str,
+                    gap_length_m: float | None = None,
+                    kinematics: pd.DataFrame | None = None,
+                    trial_info: Mapping[str, Any] | None = None,
+                    template_head_path: NDArray | None = None) -> Path:
+    """Write a trial's rerun recording (``.rrd``) atomically.
+
+    Parameters
+    ----------
+    path : path of the ``.rrd`` to write (replaced if it exists).
+    cameras : calibrated cameras, in the calibration frame.
+    config : the pipeline config (track placement, body, fps, frame offsets).
+    videos : camera name -> MP4 (H.264 is stored as is; anything else is re-encoded).
+    result : the trial's ``detections``, ``poses`` and ``body`` tables.
+    trial_name : shown as the recording's name.
+    gap_length_m : gap length (``inf`` for a cliff; ``None``: unknown, near side only).
+    kinematics : per-frame table with ``frame`` (or ``time_s``) and any of ``speed_m_s``,
+        ``pitch_deg``, ``pitch_rate_deg_s``, ``head_z_m``; missing series are computed by
+        finite differences of the body table.
+    trial_info : outcome and initial conditions, shown as a table.
+    template_head_path : (N, 2) template-predicted head path, columns x and z (m, track
+        frame), drawn at the measured head's median y.
+
+    Returns
+    -------
+    Path of the written recording.
+    """
+    path = Path(path)
+    body = result.body.sort_values("frame", kind="stable").reset_index(drop=True)
+    frames = body.frame.to_numpy(np.int64)
+    if len(frames) and not np.array_equal(frames, np.arange(len(frames))):
+        raise InputError("the body table must hold one row per trial frame 0, 1, 2, ...")
+    unknown = sorted(set(videos) - {c.name for c in cameras})
+    if unknown:
+        raise InputError(f"no calibrated camera for video(s) of {', '.join(unknown)}")
+    if template_head_path is not None:
+        template_head_path = np.asarray(template_head_path, dtype=float)
+        if template_head_path.ndim != 2 or template_head_path.shape[1] != 2:
+            raise InputError("template_head_path must have shape (N, 2): x and z in metres")
+    com = body[["com_x_m", "com_y_m", "com_z_m"]].to_numpy(float)
+    head = body[["head_x_m", "head_y_m", "head_z_m"]].to_numpy(float)
+    R = body_rotations(body)
+    valid = np.isfinite(com).all(axis=1) & np.isfinite(R).all(axis=(1, 2))
+    b = config.body.template.length_m
+    xs = np.concatenate([com[valid, 0], head[valid, 0], [0.0]])
+    gap = gap_length_m if gap_length_m is not None and math.isfinite(gap_length_m) else 0.0
+    near = max(2 * b, b - xs.min())
+    far = max(2 * b, xs.max() + b - gap)
+    centres = [camera_in_track(c, config)[1] for c in cameras]
+    plane = 0.15 * float(np.median([np.linalg.norm(c) for c in centres])) if centres else b
+    warnings = list(getattr(result, "warnings", []))
+
+    def log(rec: rr.RecordingStream, work: Path) -> None:
+        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        rec.log("world/track", track_boxes(config, gap_length_m, near_length_m=near,
+                                           far_length_m=far), static=True)
+        _log_cameras(rec, cameras, config, plane)
+        for cam in cameras:
+            if cam.name in videos:
+                _log_video(rec, cam.name, Path(videos[cam.name]), config, len(frames), work)
+            _log_detections(rec, cam.name, result.detections, config, frames)
+            _log_reprojection(rec, cam, config, frames, R, com, head, valid)
+        _log_body(rec, config, frames, R, com, head, valid)
+        _log_tags(rec, result.poses, config, frames)
+        if template_head_path is not None and len(template_head_path) >= 2:
+            y = float(np.nanmedian(head[:, 1])) if valid.any() else 0.0
+            xyz = np.column_stack([template_head_path[:, 0],
+                                   np.full(len(template_head_path), y),
+                                   template_head_path[:, 1]])
+            rec.log("world/paths/template_head",
+                    rr.LineStrips3D(_path_strips(xyz), colors=[TEMPLATE_COLOUR],
+                                    radii=[0.004 * b], labels=["template head path"]),
+                    static=True)
+        _log_series(rec, body, kinematics, config.fps)
+        rec.log("trial/info", rr.TextDocument(_info_markdown(trial_name, trial_info, warnings),
+                                              media_type=rr.MediaType.MARKDOWN), static=True)
+
+    return _save(path, trial_blueprint([c.name for c in cameras]), trial_name, log)
+
+
+def outcome_colour(outcome: str) -> tuple[int, int, int]:
+    """Colour of a trial's outcome (traversed green, fell red, anything else grey)."""
+    return OUTCOME_COLOURS.get(outcome, OTHER_OUTCOME_COLOUR)
+
+
+def write_session_recording(path: str | Path,
+                            trials: Sequence[tuple[str, pd.DataFrame, str]],
+                            config: PipelineConfig) -> Path:
+    """Write every trial's head path, coloured by outcome, into one ``.rrd``.
+
+    Parameters
+    ----------
+    path : the ``.rrd`` to write (atomically; replaced if it exists).
+    trials : ``(trial name, body table, outcome)`` per trial.
+    config : the session config (track, body, fps, ``[[trial]]`` gap lengths).
+
+    Returns
+    -------
+    Path of the written recording.
+    """
+    path = Path(path)
+    b = config.body.template.length_m
+    gaps = {t.name: t.gap_length_m for t in config.trials}
+    lengths = {gaps[name] for name, _, _ in trials if name in gaps}
+    gap = lengths.pop() if len(lengths) == 1 else None
+    xs = np.concatenate([[0.0]] + [body.head_x_m.to_numpy(float) for _, body, _ in trials])
+    xs = xs[np.isfinite(xs)]
+    near = max(2 * b, b - xs.min())
+    far = max(2 * b, xs.max() + b - (gap if gap is not None and math.isfinite(gap) else 0.0))
+
+    def log(rec: rr.RecordingStream, work: Path) -> None:
+        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        rec.log("world/track", track_boxes(config, gap, near_length_m=near, far_length_m=far),
+                static=True)
+        rows = ["| trial | outcome | gap (m) |", "|---|---|---|"]
+        for name, body, outcome in trials:
+            part = rr.escape_entity_path_part(name)
+            colour = outcome_colour(outcome)
+            head = body[["head_x_m", "head_y_m", "head_z_m"]].to_numpy(float)
+            strips = _path_strips(head)
+            if strips:
+                rec.log(f"world/trials/{part}",
+                        rr.LineStrips3D(strips, colors=[colour] * len(strips),
+                                        radii=[0.004 * b] * len(strips),
+                                        labels=[f"{name} ({outcome})"] * len(strips)),
+                        static=True)
+            entity = f"plots/head_height/{part}"
+            rec.log(entity, rr.SeriesLines(colors=[colour], names=[name]), static=True)
+            frame_values = body.frame.to_numpy(np.int64)
+            z = body.head_z_m.to_numpy(float)
+            keep = np.isfinite(z)
+            rec.send_columns(entity, indexes=_time_index(frame_values[keep], config.fps),
+                             columns=rr.Scalars.columns(scalars=z[keep]))
+            rows.append(f"| {name} | {outcome} | {gaps.get(name, float('nan')):.3g} |")
+        rec.log("session/trials", rr.TextDocument("# Trials\n\n" + "\n".join(rows) + "\n",
+                                                  media_type=rr.MediaType.MARKDOWN), static=True)
+
+    blueprint = rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(origin="world", name="head paths"),
+            rrb.Vertical(rrb.TimeSeriesView(origin="plots/head_height", name="head height (m)"),
+                         rrb.TextDocumentView(origin="session", name="trials")),
+            column_shares=[3, 2]),
+        rrb.TimePanel(timeline="frame"),
+        collapse_panels=True)
+    return _save(path, blueprint, f"session {config.path.stem}", log)
