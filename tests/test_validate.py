@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -30,7 +31,7 @@ def test_a_misplaced_design_shows_up_as_its_error(inputs):
     """Shift one tag's designed position by 3 mm: the alignment cannot hide it."""
     obj, images, cameras = inputs
     tags = list(obj.tags)
-    tags[4] = dataclasses.replace(tags[4], centre=tags[4].centre + [0.003, 0.0, 0.0])
+    tags[4] = dataclasses.replace(tags[4], centre=tags[4].centre + np.array([0.003, 0.0, 0.0]))
     result = validate_object(dataclasses.replace(obj, tags=tuple(tags)), images, cameras)
     moved = result.errors[result.errors.tag_id == tags[4].tag_id]
     # the rigid alignment absorbs 1/9 of the shift (tag 4 is the grid's centre)

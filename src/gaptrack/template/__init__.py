@@ -7,7 +7,6 @@ from gaptrack.template.model import (
     max_gap,
     simulate,
 )
-
 from gaptrack.template.sweep import SweepResult, case_summary, froude_grid, plot_sweep
 
 __all__ = ["PRESETS", "SweepResult", "TemplateBody", "TemplateResult", "case_summary",

@@ -31,7 +31,7 @@ import numpy as np
 import pandas as pd
 import rerun as rr
 import rerun.blueprint as rrb
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
 from gaptrack.config import PipelineConfig
@@ -388,9 +388,17 @@ def _info_markdown(trial_name: str, trial_info: Mapping[str, Any] | None,
     return "\n".join(lines) + "\n"
 
 
-def trial_blueprint(camera_names: Sequence[str]) -> rrb.Blueprint:
-    """The default layout: 3-D track and plots on the left, one image per camera right."""
+def trial_blueprint(camera_names: Sequence[str], *,
+                    eye: tuple[ArrayLike, ArrayLike] | None = None,
+                    play_state: str | None = None) -> rrb.Blueprint:
+    """The default layout: 3-D track and plots on the left, one image per camera right.
+
+    ``eye`` is the 3-D view's initial ``(position, look_target)`` in the track frame;
+    ``play_state`` the time panel's (``"paused"``, ``"playing"`` or ``"following"``).
+    """
     hidden = [f"- /world/cameras/{c}/video" for c in camera_names]
+    controls = None if eye is None else rrb.EyeControls3D(
+        kind=rrb.Eye3DKind.Orbital, position=eye[0], look_target=eye[1], eye_up=(0, 0, 1))
     plots = [rrb.TimeSeriesView(origin=f"plots/{name}", name=label)
              for name, (label, _, _) in SERIES.items()]
     cameras = [rrb.Spatial2DView(origin=f"world/cameras/{c}", name=c) for c in camera_names]
@@ -398,14 +406,22 @@ def trial_blueprint(camera_names: Sequence[str]) -> rrb.Blueprint:
         rrb.Horizontal(
             rrb.Vertical(
                 rrb.Spatial3DView(origin="world", contents=["+ /world/**", *hidden],
-                                  name="track (3-D)"),
+                                  name="track (3-D)", eye_controls=controls),
                 rrb.Grid(*plots, grid_columns=2),
                 row_shares=[3, 2]),
             rrb.Vertical(*cameras, rrb.TextDocumentView(origin="trial", name="trial"),
-                         row_shares=[2] * len(cameras) + [1]),
+                         row_shares=[2] * len(camera_names) + [1]),
             column_shares=[3, 2]),
-        rrb.TimePanel(timeline="frame"),
+        rrb.TimePanel(timeline="frame", play_state=play_state),
         collapse_panels=True)
+
+
+def default_eye(near_length_m: float, gap_length_m: float | None
+                ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """A 3-D viewpoint behind and to the right of the approach, looking at the gap."""
+    gap = gap_length_m if gap_length_m is not None and math.isfinite(gap_length_m) else 0.0
+    target = np.array([gap / 2, 0.0, 0.0])
+    return target + near_length_m * np.array([-0.9, -1.5, 0.9]), target
 
 
 def _save(path: Path, blueprint: rrb.Blueprint, name: str,
@@ -512,7 +528,8 @@ def write_recording(path: str | Path, *, cameras: Sequence[Camera], config: Pipe
         rec.log("trial/info", rr.TextDocument(_info_markdown(trial_name, trial_info, warnings),
                                               media_type=rr.MediaType.MARKDOWN), static=True)
 
-    return _save(path, trial_blueprint([c.name for c in cameras]), trial_name, log)
+    blueprint = trial_blueprint([c.name for c in cameras], eye=default_eye(near, gap_length_m))
+    return _save(path, blueprint, trial_name, log)
 
 
 def outcome_colour(outcome: str) -> tuple[int, int, int]:
@@ -572,9 +589,13 @@ def write_session_recording(path: str | Path,
         rec.log("session/trials", rr.TextDocument("# Trials\n\n" + "\n".join(rows) + "\n",
                                                   media_type=rr.MediaType.MARKDOWN), static=True)
 
+    eye = default_eye(near, gap)
     blueprint = rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial3DView(origin="world", name="head paths"),
+            rrb.Spatial3DView(origin="world", name="head paths",
+                              eye_controls=rrb.EyeControls3D(
+                                  kind=rrb.Eye3DKind.Orbital, position=eye[0],
+                                  look_target=eye[1], eye_up=(0, 0, 1))),
             rrb.Vertical(rrb.TimeSeriesView(origin="plots/head_height", name="head height (m)"),
                          rrb.TextDocumentView(origin="session", name="trials")),
             column_shares=[3, 2]),
