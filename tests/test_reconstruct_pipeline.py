@@ -38,7 +38,9 @@ def reconstructed(request):
     cfg, cameras = _session(request.param)
     trial = cfg.trials[0]
     videos = [trial.folder / f"{c}.mp4" for c in cfg.cameras]
-    return request.param, cfg, reconstruct_trial(videos, cameras, cfg, jobs=1)
+    return request.param, cfg, reconstruct_trial(videos, cameras, cfg, jobs=1,
+                                                 gap_length_m=trial.gap_length_m,
+                                                 trial_name=trial.name)
 
 
 def test_accuracy_against_truth(reconstructed):
@@ -57,6 +59,28 @@ def test_accuracy_against_truth(reconstructed):
     assert rms("head") <= LIMITS[name]["head"]
     assert np.sqrt(np.mean((m.pitch_deg - m.pitch_deg_t) ** 2)) <= LIMITS[name]["pitch"]
     assert not result.warnings
+
+
+def test_initial_conditions_and_outcome_match_truth(reconstructed):
+    """Issue 6's tolerances, against the same definitions applied to the exact truth."""
+    from gaptrack.kinematics import classify_trial
+
+    _, cfg, result = reconstructed
+    trial = cfg.trials[0]
+    truth_body = read_table(trial.folder / "truth" / "body.parquet", TRUTH_BODY)
+    true = classify_trial(truth_body, trial=trial.name, fps=cfg.fps, model=cfg.body,
+                          gap_length_m=trial.gap_length_m, gap_depth_m=cfg.track.gap_depth_m,
+                          track_width_m=cfg.track.width_m).iloc[0]
+    got = result.trial.iloc[0]
+    studio = pd.read_parquet(trial.folder / "truth" / "trial.parquet").iloc[0]
+    assert got.status == "ok" and got.outcome == true.outcome == studio.outcome
+    assert got.head_bridged == true.head_bridged == studio.head_bridged
+    assert got.v0_m_s == pytest.approx(true.v0_m_s, rel=0.02)
+    assert abs(got.beta0_deg - true.beta0_deg) <= 1.0
+    assert abs(got.omega0_deg_s - true.omega0_deg_s) <= 15.0
+    if not got.head_bridged:
+        assert got.max_reach_m == pytest.approx(studio.max_reach_m, rel=0.03)
+    assert list(result.kinematics.frame) == list(result.body.frame)
 
 
 def test_tables_follow_their_schemas_and_mark_gaps(reconstructed):

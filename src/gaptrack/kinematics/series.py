@@ -12,8 +12,10 @@ Definitions (track frame, SI inside, degrees only in column names):
   bridged by interpolation).
 * Gap encounter: the first frame ``k_e`` whose head position ``x`` has reached the near
   edge (``head_x >= 0``). Initial values average the raw values of the 4 frames immediately
-  before it (``k_e-4 .. k_e-1``), except the pitch rate ``omega0``, averaged over the
-  frames from the head reaching the near edge until the CoM passes it
+  before it (``k_e-4 .. k_e-1``): pitch, yaw and roll are their means there, and the CoM
+  velocity is the mean velocity over those frames, ``(com[k_e-1] - com[k_e-4]) / 3 dt``
+  (so that no frame after the encounter enters it). The pitch rate ``omega0`` is the mean
+  of the per-frame pitch rate from the head reaching the near edge until the CoM passes it
   (``k_e .. k_c - 1`` with ``k_c`` the first frame with ``com_x >= 0``).
 * ``theta0 = |alpha0|`` (angle of incidence, yaw taken as heading as the paper does),
   ``v0 = v cos(theta0)``, Froude number ``Fr = v0 / sqrt(g z_hip)``; also the heading-minus-
@@ -131,15 +133,18 @@ def initial_conditions(body: pd.DataFrame, fps: float, hip_height_m: float
     def mean(key: str) -> float:
         return float(np.mean(raw[key][window]))
 
+    com = body[["com_x_m", "com_y_m", "com_z_m"]].to_numpy(dtype=float)
+    vx, vy, vz = (com[k_e - 1] - com[k_e - WINDOW]) * fps / (WINDOW - 1)
+
     passed = np.flatnonzero(np.nan_to_num(com_x, nan=-np.inf) >= 0.0)
     k_c = int(passed[passed >= k_e][0]) if np.any(passed >= k_e) else len(com_x)
     omega = raw["omega"][k_e:max(k_c, k_e + 1)]
     omega = omega[np.isfinite(omega)]
     alpha0 = float(np.angle(np.mean(np.exp(1j * raw["yaw"][window]))))
     theta0 = abs(alpha0)
-    speed = mean("speed")
+    speed = float(np.hypot(vx, vy))
     v0 = speed * np.cos(theta0)
-    heading = float(np.angle(np.mean(np.exp(1j * raw["heading"][window]))))
+    heading = float(np.arctan2(vy, vx))
     t_prev, t_next = body["time_s"].iloc[k_e - 1], body["time_s"].iloc[k_e]
     x_prev, x_next = head_x[k_e - 1], head_x[k_e]
     t_enc = float(t_prev + (t_next - t_prev) * (-x_prev) / (x_next - x_prev)
@@ -149,4 +154,4 @@ def initial_conditions(body: pd.DataFrame, fps: float, hip_height_m: float
         float(omega.mean()) if omega.size else float("nan"), alpha0, theta0, mean("roll"),
         float(v0 / np.sqrt(G * hip_height_m)),
         float(np.angle(np.exp(1j * (heading - alpha0)))),
-        float(np.mean(raw["vz"][window]) / np.mean(raw["vx"][window])), int(omega.size))
+        float(vz / vx), int(omega.size))

@@ -232,37 +232,73 @@ def _binarise(
 def _candidates(
     binary: NDArray[np.uint8], scale: int, min_side_px: float
 ) -> NDArray[np.float64]:
-    """Convex dark quadrilaterals, shape (N, 4, 2), px at full resolution, clockwise."""
+    """Convex dark quadrilaterals, shape (N, 4, 2), px at full resolution, clockwise.
+
+    Outer boundaries give the outline of the black ring. A hole whose dark component
+    has no quadrilateral outer boundary (the ring merged with dark surroundings, or a
+    large ring's outer band merged with the shadow beside a thin white margin) is the
+    ring's inner edge, seven cells across; it is grown to nine cells.
+    """
     contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
     if not contours:
         return np.empty((0, 4, 2))
     min_side = min_side_px / scale
     min_len = 2.6 * min_side
-    outer = hierarchy[0, :, 3] < 0
-    quads = []
-    for c, is_outer in zip(contours, outer, strict=True):
-        if not is_outer or len(c) < min_len:
-            continue
-        approx = cv2.approxPolyDP(c, 0.04 * len(c) + 0.5, True)
-        if len(approx) != 4 or not cv2.isContourConvex(approx):
-            continue
-        quads.append(approx[:, 0, :])
-    if not quads:
+    parent = hierarchy[0, :, 3]
+    quads, holes, has_quad = [], [], set()
+    for i in np.flatnonzero(parent < 0):
+        approx = _quad(contours[i], min_len)
+        if approx is not None:
+            quads.append(approx)
+            has_quad.add(i)
+    for i in np.flatnonzero(parent >= 0):
+        if parent[i] not in has_quad:
+            approx = _quad(contours[i], min_len * 7 / 9)
+            if approx is not None:
+                holes.append(approx)
+    if not quads and not holes:
         return np.empty((0, 4, 2))
-    q = np.asarray(quads, dtype=np.float64)
-    sides = np.linalg.norm(q - np.roll(q, -1, axis=1), axis=2)
-    keep = (sides.min(1) >= 0.8 * min_side) & (sides.min(1) >= 0.25 * sides.max(1))
-    q = q[keep]
-    # clockwise on screen (v down) means a positive shoelace sum
-    nxt = np.roll(q, -1, axis=1)
-    area = np.sum(q[:, :, 0] * nxt[:, :, 1] - nxt[:, :, 0] * q[:, :, 1], axis=1)
-    q[area < 0] = q[area < 0, ::-1]
-    # contour points are centres of the outermost dark pixels; the edge lies ~half a
-    # pixel further out, then map pixel centres of the search scale to full resolution
+    q = _clockwise(np.asarray(quads + holes, dtype=np.float64).reshape(-1, 4, 2))
+    # contour points are centres of the dark pixels at the boundary; the edge lies ~half
+    # a pixel further out (outer boundaries) or in (holes)
+    grow = np.where(np.arange(len(q)) < len(quads), 0.7, -0.5)[:, None, None]
     centre = q.mean(1, keepdims=True)
     radial = q - centre
-    q = centre + radial * (1 + 0.7 / np.maximum(np.linalg.norm(radial, axis=2, keepdims=True), 1))
-    return scale * (q + 0.5) - 0.5
+    q = centre + radial * (1 + grow / np.maximum(np.linalg.norm(radial, axis=2, keepdims=True), 1))
+    if holes:
+        q[len(quads):] = _remap_cells(q[len(quads):], 1.0, 8.0, 0.0, 9.0)
+    sides = _side_lengths(q)
+    keep = (sides.min(1) >= 0.8 * min_side) & (sides.min(1) >= 0.25 * sides.max(1))
+    # map pixel centres of the search scale to full resolution
+    return scale * (q[keep] + 0.5) - 0.5
+
+
+def _quad(contour: NDArray[np.int32], min_len: float) -> NDArray[np.int32] | None:
+    """Convex 4-vertex polygon approximating a contour of at least ``min_len`` points."""
+    if len(contour) < min_len:
+        return None
+    approx = cv2.approxPolyDP(contour, 0.04 * len(contour) + 0.5, True)
+    if len(approx) != 4 or not cv2.isContourConvex(approx):
+        return None
+    return approx[:, 0, :]
+
+
+def _clockwise(q: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Quads (N, 4, 2) reordered clockwise on screen (v down: positive shoelace sum)."""
+    nxt = q[:, _NEXT]
+    area = np.sum(q[:, :, 0] * nxt[:, :, 1] - nxt[:, :, 0] * q[:, :, 1], axis=1)
+    q[area < 0] = q[area < 0, ::-1]
+    return q
+
+
+def _remap_cells(
+    quads: NDArray[np.float64], lo: float, hi: float, new_lo: float, new_hi: float
+) -> NDArray[np.float64]:
+    """Quads (N, 4, 2) spanning cells [lo, hi]^2 of a tag, re-cut to span [new_lo, new_hi]^2."""
+    src = np.array([[lo, lo], [hi, lo], [hi, hi], [lo, hi]], np.float32)
+    dst = np.array([[new_lo, new_lo], [new_hi, new_lo], [new_hi, new_hi], [new_lo, new_hi]])
+    hom = np.stack([cv2.getPerspectiveTransform(src, qd.astype(np.float32)) for qd in quads])
+    return _apply(hom, np.broadcast_to(dst, quads.shape))
 
 
 def _sample(grey: NDArray[np.uint8], pts: NDArray[np.float64]) -> NDArray[np.float32]:
@@ -539,7 +575,12 @@ def _detect_grey(
     quads = _candidates(binary, scale, min_side_px)
     if len(quads) == 0:
         return [], levels
-    quads = quads[_plausible(grey, quads)]
+    plausible = _plausible(grey, quads)
+    if not plausible.all():
+        # a tag darker than its surroundings (shade): the white margin joins the dark
+        # component and the outline is one cell too large on each side
+        shrunk = _remap_cells(quads[~plausible], 0.0, TAG_CELLS + 2.0, 1.0, TAG_CELLS + 1.0)
+        quads = np.concatenate([quads[plausible], shrunk[_plausible(grey, shrunk)]])
     if refine and len(quads):
         quads, ok = _refine(grey, quads)
         quads = quads[ok]
@@ -564,11 +605,8 @@ def _decode(
     half = 0.5 * (white - black)
     with np.errstate(divide="ignore", invalid="ignore"):
         margin = (cells - thr[:, None, None]) / half[:, None, None]  # >0 white, <0 black
-    valid = (
-        (white - black > max(10.0, 6.0 * sigma))
-        & (margin[:, _RING_BLACK] < 0).all(1)
-        & (margin[:, _RING_WHITE] > 0).all(1)
-    )
+    ring_wrong = (margin[:, _RING_BLACK] >= 0).sum(1) + (margin[:, _RING_WHITE] <= 0).sum(1)
+    valid = (white - black > max(10.0, 6.0 * sigma)) & (ring_wrong <= 1)
     idx = np.flatnonzero(valid)
     if idx.size == 0:
         return []
@@ -581,8 +619,8 @@ def _decode(
             continue
         expected = np.rot90(printed_code(dec.tag_id), dec.rotation)
         signed = np.where(expected == 1, cm, -cm)
-        if dec.hamming and signed.min() < -0.5:
-            continue  # never flip a confidently read bit
+        if dec.hamming and (signed.min() < -0.5 or ring_wrong[k]):
+            continue  # never flip a confidently read bit, nor any bit of a defective ring
         worst = min(float(signed.min()), float(-m[_RING_BLACK].max()), float(m[_RING_WHITE].min()))
         corners = np.roll(quads[k], dec.rotation, axis=0)
         det = Detection(dec.tag_id, corners, dec.hamming, float(np.clip(0.5 + 0.5 * worst, 0, 1)))

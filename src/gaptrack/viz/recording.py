@@ -188,9 +188,11 @@ def _time_index(frames: NDArray, fps: float) -> list[rr.TimeColumn]:
 
 
 def _log_cameras(rec: rr.RecordingStream, cameras: Sequence[Camera],
-                 config: PipelineConfig, plane_m: float) -> None:
+                 config: PipelineConfig) -> None:
+    """Each camera's pose and pinhole; its frustum reaches halfway to the track origin."""
     for cam in cameras:
         R, centre = camera_in_track(cam, config)
+        plane_m = 0.5 * float(np.linalg.norm(centre))
         entity = f"world/cameras/{cam.name}"
         K = cam.K.copy()
         K[:2, 2] += HALF_PIXEL
@@ -412,16 +414,16 @@ def trial_blueprint(camera_names: Sequence[str], *,
             rrb.Vertical(*cameras, rrb.TextDocumentView(origin="trial", name="trial"),
                          row_shares=[2] * len(camera_names) + [1]),
             column_shares=[3, 2]),
-        rrb.TimePanel(timeline="frame", play_state=play_state),
+        rrb.TimePanel(timeline="frame", play_state=play_state, state="collapsed"),
         collapse_panels=True)
 
 
 def default_eye(near_length_m: float, gap_length_m: float | None
                 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """A 3-D viewpoint behind and to the right of the approach, looking at the gap."""
+    """A 3-D viewpoint to the right of the approach and above it, looking at the gap."""
     gap = gap_length_m if gap_length_m is not None and math.isfinite(gap_length_m) else 0.0
     target = np.array([gap / 2, 0.0, 0.0])
-    return target + near_length_m * np.array([-0.9, -1.5, 0.9]), target
+    return target + near_length_m * np.array([-0.5, -2.2, 1.4]), target
 
 
 def _save(path: Path, blueprint: rrb.Blueprint, name: str,
@@ -499,15 +501,13 @@ def write_recording(path: str | Path, *, cameras: Sequence[Camera], config: Pipe
     gap = gap_length_m if gap_length_m is not None and math.isfinite(gap_length_m) else 0.0
     near = max(2 * b, b - xs.min())
     far = max(2 * b, xs.max() + b - gap)
-    centres = [camera_in_track(c, config)[1] for c in cameras]
-    plane = 0.15 * float(np.median([np.linalg.norm(c) for c in centres])) if centres else b
     warnings = list(getattr(result, "warnings", []))
 
     def log(rec: rr.RecordingStream, work: Path) -> None:
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         rec.log("world/track", track_boxes(config, gap_length_m, near_length_m=near,
                                            far_length_m=far), static=True)
-        _log_cameras(rec, cameras, config, plane)
+        _log_cameras(rec, cameras, config)
         for cam in cameras:
             if cam.name in videos:
                 _log_video(rec, cam.name, Path(videos[cam.name]), config, len(frames), work)

@@ -1,0 +1,116 @@
+"""Kinematics, initial conditions and classification against exact studio truth."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from gaptrack.body.model import load_body
+from gaptrack.kinematics import ClassifyOptions, classify_trial, initial_conditions, kinematics
+from gaptrack.synth.presets import ANIMAL, ROBOT
+from gaptrack.synth.studio import truth_body_frame
+from gaptrack.synth.trial import TrialSpec, simulate_motion
+
+FPS = 500.0
+
+
+def _model(preset):
+    b = preset.body
+    return load_body({"length_m": b.length_m, "mass_kg": b.template.mass_kg,
+                      "hip_height_m": b.template.hip_height_m,
+                      "inertia_kg_m2": b.template.inertia_kg_m2,
+                      "head_m": list(b.head_offset),
+                      "box_m": [b.length_m, b.width_m, b.thickness_m],
+                      "tags": [{"id": b.tag_id, "size_m": b.tag_size_m,
+                                "position_m": list(b.tag_offset_m)}]})
+
+
+def _truth(preset, spec):
+    motion = simulate_motion(spec, preset)
+    return motion, truth_body_frame(motion, np.arange(spec.n_frames) / FPS)
+
+
+def _classify(preset, body, gap, **kw):
+    return classify_trial(body, trial="t", fps=FPS, model=_model(preset), gap_length_m=gap,
+                          gap_depth_m=preset.gap_depth_m, track_width_m=preset.track_width_m,
+                          **kw).iloc[0]
+
+
+def test_series_definitions_on_exact_motion():
+    n = 40
+    t = np.arange(n) / FPS
+    body = pd.DataFrame({"frame": np.arange(n), "time_s": t, "com_x_m": 0.5 * t - 0.1,
+                         "com_y_m": 0.2 * t, "com_z_m": 0.005 + 0 * t,
+                         "head_x_m": 0.5 * t - 0.075, "head_y_m": 0 * t, "head_z_m": 0 * t + 0.01,
+                         "yaw_deg": 0 * t, "pitch_deg": 10 + 100 * t, "roll_deg": 0 * t})
+    body.loc[20, ["com_x_m", "head_x_m", "pitch_deg"]] = np.nan  # one lost frame
+    kin = kinematics(body, FPS)
+    ok = kin.speed_m_s.notna()
+    np.testing.assert_allclose(kin.speed_m_s[ok], np.hypot(0.5, 0.2), rtol=1e-9)
+    np.testing.assert_allclose(kin.pitch_rate_deg_s[ok], 100.0, rtol=1e-9)
+    # the 4-frame window of frame k covers k-2 .. k+1: centred at k - 0.5
+    np.testing.assert_allclose(kin.pitch_deg[5], 10 + 100 * (5 - 0.5) / FPS, rtol=1e-12)
+    # every window touching the lost frame is NaN: frames 19..22 (and the ends)
+    assert kin.pitch_deg[18:23].isna().sum() == 4 and np.isfinite(kin.pitch_deg[17])
+    assert kin.speed_m_s.iloc[:2].isna().all() and kin.speed_m_s.iloc[-1:].isna().all()
+
+
+@pytest.mark.parametrize("preset", [ANIMAL, ROBOT], ids=lambda p: p.name)
+def test_initial_conditions_of_a_steady_run(preset):
+    spec = TrialSpec(0.8 * preset.body.length_m, preset.speed_m_s, np.radians(7),
+                     heading=np.radians(12), n_frames=300, bounce_fraction=0.0,
+                     pitch_amplitude=0.0, roll_amplitude=0.0, yaw_amplitude=0.0)
+    motion, body = _truth(preset, spec)
+    ic = initial_conditions(body, FPS, preset.body.template.hip_height_m)
+    assert ic.t_encounter_s == pytest.approx(motion.t_encounter, abs=1e-4)
+    assert ic.v0 == pytest.approx(preset.speed_m_s * np.cos(np.radians(12)), rel=2e-3)
+    assert np.degrees(ic.theta0) == pytest.approx(12.0, abs=0.01)
+    assert np.degrees(ic.beta0) == pytest.approx(7.0, abs=0.01)
+    assert abs(np.degrees(ic.heading_minus_yaw)) < 0.01
+    # omega0 averages from the head at the edge until the CoM passes it: the body has
+    # already started to pitch down under gravity
+    assert ic.omega0 < 0 and ic.n_omega_frames > 3
+    assert ic.froude == pytest.approx(ic.v0 / np.sqrt(9.81 * preset.body.template.hip_height_m))
+
+
+@pytest.mark.parametrize("preset", [ANIMAL, ROBOT], ids=lambda p: p.name)
+def test_outcomes_and_reach(preset):
+    b = preset.body.length_m
+    spec = TrialSpec(np.inf, preset.speed_m_s, np.radians(5), n_frames=400)
+    motion, body = _truth(preset, spec)
+    cliff = _classify(preset, body, np.inf)
+    assert cliff.status == "ok" and cliff.outcome == "fell" and not cliff.head_bridged
+    assert cliff.max_reach_m == pytest.approx(motion.max_reach_m, rel=0.005)
+    d = cliff.max_reach_m
+    for gap, bridged in ((0.8 * d, True), (1.25 * d, False), (0.2 * b, True)):
+        motion, body = _truth(preset, dataclasses.replace(spec, gap_length_m=gap))
+        row = _classify(preset, body, gap)
+        assert (row.head_bridged, row.traversed) == (motion.head_bridged, motion.traversed)
+        assert row.head_bridged == bridged
+        assert row.outcome == ("traversed" if bridged else "fell")
+        assert row.template_d_m > 0 and row.template_traversed == (row.template_d_m > gap)
+
+
+def test_rejections():
+    spec = TrialSpec(0.04, 0.6, np.radians(10), n_frames=250)
+    _, body = _truth(ANIMAL, spec)
+    assert _classify(ANIMAL, body, 0.04).status == "ok"
+    wall = body.copy()
+    wall[["com_y_m", "head_y_m"]] += 0.14
+    assert _classify(ANIMAL, wall, 0.04).reason == "hit the side wall"
+    lost = body.copy()
+    k_e = int(np.argmax(body.head_x_m.to_numpy() >= 0))
+    lost.loc[k_e + 2: k_e + 20, ["com_x_m", "com_y_m", "com_z_m", "head_x_m", "head_y_m",
+                                 "head_z_m", "yaw_deg", "pitch_deg", "roll_deg"]] = np.nan
+    assert _classify(ANIMAL, lost, 0.04).reason == "left the cameras' view or lost the tag"
+    back = body.copy()
+    back.loc[: k_e - 30, ["com_x_m", "head_x_m"]] += 0.015  # it backed off 14 mm
+    assert _classify(ANIMAL, back, 0.04).reason == "turned back"
+    short = body.iloc[: k_e - 5]
+    assert _classify(ANIMAL, short, 0.04).reason in ("stopped before the gap",
+                                                      "left the cameras' view or lost the tag")
+    slow = _classify(ANIMAL, body, 0.04, options=ClassifyOptions(min_speed_m_s=1.0))
+    assert slow.reason == "stopped before the gap"
