@@ -549,3 +549,36 @@ def template_sweep(
     if table is not None:
         write_atomic(table, lambda p: result.to_frame().to_csv(p, index=False), force=force)
     typer.echo(f"{result.d.size} initial conditions -> {output}")
+
+
+@app.command()
+@reports_errors
+def summarize(
+    outputs: Annotated[list[Path], typer.Argument(help="Reconstruction output folders.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Report folder.")],
+    config: Annotated[Path, typer.Option(help="Config with the body (for body lengths).")],
+    force: Annotated[bool, typer.Option("--force", help="Overwrite the report.")] = False,
+) -> None:
+    """Traversal probability per gap with template prediction, regression, figures."""
+    from gaptrack.config import load_config
+    from gaptrack.stats.report import summarize as run
+
+    body = load_config(config).body
+    result = run(outputs, output, body_length_m=body.template.length_m, force=force)
+    typer.echo(f"{result['accepted']} of {result['trials']} trials accepted; "
+               f"regression: {result['regression']}; report in {output}")
+
+
+@app.command()
+@reports_errors
+def export(
+    outputs: Annotated[list[Path], typer.Argument(help="Reconstruction output folders.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Folder for the tables.")],
+    fmt: Annotated[str, typer.Option("--format", help="csv, parquet or xlsx.")] = "csv",
+    force: Annotated[bool, typer.Option("--force", help="Overwrite the tables.")] = False,
+) -> None:
+    """Export the trial and kinematic tables (units in the column names)."""
+    from gaptrack.stats.report import export as run
+
+    for path in run(outputs, output, fmt=fmt, force=force):
+        typer.echo(f"wrote {path}")

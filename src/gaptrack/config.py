@@ -20,7 +20,8 @@
     [[trial]]               # optional: trials of a session
     name = "t01"
     folder = "trials/t01"
-    gap_length_m = 0.04               # or "inf" for a cliff
+    gap_length_m = 0.04               # or inf for a cliff
+    individual = "A1"                 # optional: who ran it (statistics per individual)
 
 Errors name the file and the key.
 """
@@ -68,6 +69,7 @@ class TrialEntry:
     name: str
     folder: Path
     gap_length_m: float
+    individual: str = ""
 
 
 @dataclass(frozen=True)
@@ -141,7 +143,8 @@ def load_config(path: str | Path) -> PipelineConfig:
                               path=path) from None
         if not gap > 0:
             raise ConfigError(f"{where}gap_length_m must be positive", path=path)
-        trials.append(TrialEntry(str(entry["name"]), path.parent / str(entry["folder"]), gap))
+        trials.append(TrialEntry(str(entry["name"]), path.parent / str(entry["folder"]), gap,
+                                 str(entry.get("individual", ""))))
     return PipelineConfig(path, float(fps), tuple(cameras), placement, body,
                           dict(offsets), session.get("codebook"), tuple(trials),
                           data.get("calibration", {}), data.get("classify", {}))

@@ -197,6 +197,7 @@ head_z_m float64 m | head height
 
 TRIAL = TableSchema("trial", "trial (a session table concatenates them)", _cols("""
 trial string - | trial name
+individual string - | animal or robot that ran the trial (statistics average per individual)
 status string - | ok or rejected
 reason string - | why a trial was rejected
 gap_length_m float64 m | gap length L (inf for a cliff)

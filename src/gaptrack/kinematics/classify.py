@@ -76,11 +76,13 @@ def _body_points(body: pd.DataFrame, model: RigidBody) -> np.ndarray:
 
 def classify_trial(body: pd.DataFrame, *, trial: str, fps: float, model: RigidBody,
                    gap_length_m: float, gap_depth_m: float, track_width_m: float,
-                   options: ClassifyOptions | None = None) -> pd.DataFrame:
+                   options: ClassifyOptions | None = None,
+                   individual: str = "") -> pd.DataFrame:
     """The one-row ``trial`` table of a reconstructed trial (see the module docstring)."""
     opts = options or ClassifyOptions()
     b = model.template.length_m
-    row = {"trial": trial, "status": "ok", "reason": "", "gap_length_m": gap_length_m}
+    row = {"trial": trial, "individual": individual or model.name, "status": "ok",
+           "reason": "", "gap_length_m": gap_length_m}
     ic = initial_conditions(body, fps, model.template.hip_height_m)
     raw = raw_series(body, fps)
     missing = ~np.isfinite(raw["com_x"])
@@ -154,6 +156,6 @@ def _finish(row: dict) -> pd.DataFrame:
     for col in ("head_bridged", "traversed", "grip_failure", "template_traversed"):
         df[col] = df[col].map(lambda v: v is True)
     df["encounter_frame"] = df["encounter_frame"].fillna(-1).astype("int64")
-    for col in ("trial", "status", "reason", "outcome"):
+    for col in ("trial", "individual", "status", "reason", "outcome"):
         df[col] = df[col].astype("string").fillna("")
     return df

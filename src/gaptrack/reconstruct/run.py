@@ -105,7 +105,7 @@ def reconstruct_trial(videos: Sequence[str | Path], cameras: Sequence[Camera],
                       config: PipelineConfig, *, jobs: int | None = None,
                       progress: Callable[[int, int], None] | None = None,
                       gap_length_m: float | None = None, trial_name: str = "trial",
-                      ) -> TrialResult:
+                      individual: str = "") -> TrialResult:
     """Detect, then estimate every tag's and the body's pose in every trial frame.
 
     With ``gap_length_m`` (``inf`` for a cliff) the kinematics and the trial's
@@ -174,7 +174,8 @@ def reconstruct_trial(videos: Sequence[str | Path], cameras: Sequence[Camera],
         trial = classify_trial(body_table, trial=trial_name, fps=config.fps, model=body,
                                gap_length_m=gap_length_m, gap_depth_m=config.track.gap_depth_m,
                                track_width_m=config.track.width_m,
-                               options=ClassifyOptions.from_table(dict(config.classify)))
+                               options=ClassifyOptions.from_table(dict(config.classify)),
+                               individual=individual)
     return TrialResult(detections, _poses_frame(tag_rows), body_table, warnings, kin, trial)
 
 

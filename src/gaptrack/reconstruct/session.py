@@ -83,7 +83,7 @@ def reconstruct_session(config: PipelineConfig, out: Path, *,
                 [v for v in videos if v.exists()], cameras, config, jobs=jobs,
                 progress=None if progress is None else (
                     lambda d, t, name=trial.name: progress(name, d, t)),
-                gap_length_m=gap, trial_name=trial.name)
+                gap_length_m=gap, trial_name=trial.name, individual=trial.individual)
             write_trial(result, out / trial.name, force=force)
             if result.trial is not None:
                 rows.append(result.trial)

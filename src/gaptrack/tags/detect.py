@@ -232,45 +232,28 @@ def _binarise(
 def _candidates(
     binary: NDArray[np.uint8], scale: int, min_side_px: float
 ) -> NDArray[np.float64]:
-    """Convex dark quadrilaterals, shape (N, 4, 2), px at full resolution, clockwise.
-
-    Outer boundaries give the outline of the black ring. A hole whose dark component
-    has no quadrilateral outer boundary (the ring merged with dark surroundings, or a
-    large ring's outer band merged with the shadow beside a thin white margin) is the
-    ring's inner edge, seven cells across; it is grown to nine cells.
-    """
+    """Convex dark quadrilaterals, shape (N, 4, 2), px at full resolution, clockwise."""
     contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
     if not contours:
         return np.empty((0, 4, 2))
     min_side = min_side_px / scale
     min_len = 2.6 * min_side
-    parent = hierarchy[0, :, 3]
-    quads, holes, has_quad = [], [], set()
-    for i in np.flatnonzero(parent < 0):
-        approx = _quad(contours[i], min_len)
-        if approx is not None:
-            quads.append(approx)
-            has_quad.add(i)
-    for i in np.flatnonzero(parent >= 0):
-        if parent[i] not in has_quad:
-            approx = _quad(contours[i], min_len * 7 / 9)
-            if approx is not None:
-                holes.append(approx)
-    if not quads and not holes:
+    quads = [
+        approx
+        for i in np.flatnonzero(hierarchy[0, :, 3] < 0)
+        if (approx := _quad(contours[i], min_len)) is not None
+    ]
+    if not quads:
         return np.empty((0, 4, 2))
-    q = _clockwise(np.asarray(quads + holes, dtype=np.float64).reshape(-1, 4, 2))
-    # contour points are centres of the dark pixels at the boundary; the edge lies ~half
-    # a pixel further out (outer boundaries) or in (holes)
-    grow = np.where(np.arange(len(q)) < len(quads), 0.7, -0.5)[:, None, None]
+    q = np.asarray(quads, dtype=np.float64)
+    sides = _side_lengths(q)
+    q = _clockwise(q[(sides.min(1) >= 0.8 * min_side) & (sides.min(1) >= 0.25 * sides.max(1))])
+    # contour points are centres of the outermost dark pixels; the edge lies ~half a
+    # pixel further out, then map pixel centres of the search scale to full resolution
     centre = q.mean(1, keepdims=True)
     radial = q - centre
-    q = centre + radial * (1 + grow / np.maximum(np.linalg.norm(radial, axis=2, keepdims=True), 1))
-    if holes:
-        q[len(quads):] = _remap_cells(q[len(quads):], 1.0, 8.0, 0.0, 9.0)
-    sides = _side_lengths(q)
-    keep = (sides.min(1) >= 0.8 * min_side) & (sides.min(1) >= 0.25 * sides.max(1))
-    # map pixel centres of the search scale to full resolution
-    return scale * (q[keep] + 0.5) - 0.5
+    q = centre + radial * (1 + 0.7 / np.maximum(np.linalg.norm(radial, axis=2, keepdims=True), 1))
+    return scale * (q + 0.5) - 0.5
 
 
 def _quad(contour: NDArray[np.int32], min_len: float) -> NDArray[np.int32] | None:
@@ -321,7 +304,10 @@ def _sample(grey: NDArray[np.uint8], pts: NDArray[np.float64]) -> NDArray[np.flo
 
 
 def _refine(
-    grey: NDArray[np.uint8], quads: NDArray[np.float64], max_ring_passes: int = 4
+    grey: NDArray[np.uint8],
+    quads: NDArray[np.float64],
+    ring_first: NDArray[np.bool_] | None = None,
+    max_ring_passes: int = 4,
 ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
     """Sub-pixel outer corners of quads (N, 4, 2); refined quads and a validity mask.
 
@@ -333,14 +319,17 @@ def _refine(
     unbiased; the outer edge is placed half a cell outside it. A quad stops once a ring
     pass moves no corner by more than ``_CONVERGED`` px (at least two ring passes); each
     quad's result depends only on its own starting polygon, never on the other quads.
+    Quads flagged in ``ring_first`` (shrunk outlines, whose outer edge search would lock
+    onto the margin's outer edge) start with a ring pass.
     """
     q = quads.copy()
+    ring_first = np.zeros(len(q), dtype=bool) if ring_first is None else ring_first
     ok = np.ones(len(q), dtype=bool)
     move = np.zeros(len(q))
     active = np.arange(len(q))
     for it in range(max_ring_passes + 1):
         qa = q[active]
-        p, w = (_outer_edge_points if it == 0 else _ring_edge_points)(grey, qa)
+        p, w = _edge_points(grey, qa, ring_first[active] | (it > 0))
         w = w * (w > 0.3 * np.median(w, axis=2, keepdims=True))
         normal, dist = _fit_lines(p, w)
         # drop outliers (occlusion, clutter) and refit
@@ -365,6 +354,20 @@ def _refine(
     # a true tag converges; a quad locked onto other structure keeps drifting
     ok &= move < np.maximum(0.15, 0.02 * _side_lengths(q).min(1) / TAG_CELLS)
     return q, ok
+
+
+def _edge_points(
+    grey: NDArray[np.uint8], q: NDArray[np.float64], ring: NDArray[np.bool_]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Edge points and weights of quads (N, 4, 2): ring passes where ``ring``, else outer."""
+    if ring.all():
+        return _ring_edge_points(grey, q)
+    if not ring.any():
+        return _outer_edge_points(grey, q)
+    p, w = np.empty((len(q), 4, _EDGE_T.size, 2)), np.empty((len(q), 4, _EDGE_T.size))
+    p[ring], w[ring] = _ring_edge_points(grey, q[ring])
+    p[~ring], w[~ring] = _outer_edge_points(grey, q[~ring])
+    return p, w
 
 
 def _side_lengths(quads: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -563,31 +566,55 @@ def _detect_grey(
     refine: bool,
     levels: _Levels | None = None,
 ) -> tuple[list[Detection], _Levels]:
-    """Detections in a grey frame or window; levels estimated here unless given."""
+    """Detections in a grey frame; levels estimated here unless given."""
+    quads, levels = _search(grey, threshold, min_side_px, levels)
+    return _verify(grey, quads, codebook, min_side_px, max_errors, refine, levels.sigma), levels
+
+
+def _search(
+    grey: NDArray[np.uint8], threshold: float | None, min_side_px: float, levels: _Levels | None
+) -> tuple[NDArray[np.float64], _Levels]:
+    """Candidate quads (N, 4, 2) of a grey frame or window, and the levels used."""
     scale = _search_scale(min_side_px)
     if min(grey.shape) < max(8, 2 * scale):
-        return [], levels or _Levels(0.0, _MIN_C)
+        return np.empty((0, 4, 2)), levels or _Levels(0.0, _MIN_C)
     sigma = _noise_sigma(grey) if levels is None else levels.sigma
     binary, c_offset = _binarise(
         _search_image(grey, scale), threshold, None if levels is None else levels.c_offset, sigma
     )
-    levels = _Levels(sigma, c_offset)
-    quads = _candidates(binary, scale, min_side_px)
+    return _candidates(binary, scale, min_side_px), _Levels(sigma, c_offset)
+
+
+def _verify(
+    grey: NDArray[np.uint8],
+    quads: NDArray[np.float64],
+    codebook: Codebook,
+    min_side_px: float,
+    max_errors: int | None,
+    refine: bool,
+    sigma: float,
+) -> list[Detection]:
+    """Ring test, refinement and decoding of candidate quads (N, 4, 2) of ``grey``."""
     if len(quads) == 0:
-        return [], levels
+        return []
     plausible = _plausible(grey, quads)
+    n_shrunk = 0
     if not plausible.all():
         # a tag darker than its surroundings (shade): the white margin joins the dark
         # component and the outline is one cell too large on each side
         shrunk = _remap_cells(quads[~plausible], 0.0, TAG_CELLS + 2.0, 1.0, TAG_CELLS + 1.0)
-        quads = np.concatenate([quads[plausible], shrunk[_plausible(grey, shrunk)]])
+        shrunk = shrunk[_plausible(grey, shrunk)]
+        quads, n_shrunk = np.concatenate([quads[plausible], shrunk]), len(shrunk)
+    else:
+        quads = quads[plausible]
     if refine and len(quads):
-        quads, ok = _refine(grey, quads)
+        ring_first = np.arange(len(quads)) >= len(quads) - n_shrunk
+        quads, ok = _refine(grey, quads, ring_first)
         quads = quads[ok]
     quads = quads[_side_lengths(quads).min(1) >= min_side_px]
     if len(quads) == 0:
-        return [], levels
-    return _decode(grey, quads, codebook, max_errors, sigma), levels
+        return []
+    return _decode(grey, quads, codebook, max_errors, sigma)
 
 
 def _decode(

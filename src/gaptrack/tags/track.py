@@ -7,11 +7,13 @@ centre (constant velocity from its last two centres), of half-side
 ``window_scale`` times the tag's last side plus the distance it moved last frame.
 Windows that overlap are merged, so each tag is searched once.
 
-The window search is the full-frame detector itself (same candidate search, refinement
-and decoding) applied to the crop, with the noise level and threshold offset of the last
-full-frame search. Window origins are multiples of the search's downscaling factor, so a
-tag well inside a window yields the same binary image, candidate polygon and therefore
-the same corners as a full-frame search of that frame.
+The window search is the full-frame detector's candidate search applied to each crop,
+with the noise level and threshold offset of the last full-frame search; the candidates
+of all windows are then verified, refined and decoded together, in one batch (the
+refinement of a quad depends only on its own starting polygon). Window origins are
+multiples of the search's downscaling factor, so a tag well inside a window yields the
+same binary image, candidate polygon and therefore the same corners as a full-frame
+search of that frame.
 """
 
 from __future__ import annotations
@@ -28,7 +30,9 @@ from gaptrack.tags.detect import (
     _check_options,
     _detect_grey,
     _Levels,
+    _search,
     _search_scale,
+    _verify,
     to_grey,
 )
 
@@ -134,24 +138,31 @@ def _windows(
         centre = last + step
         half = window_scale * sides[tag_id] + float(np.abs(step).max()) + _MARGIN_PX
         boxes.append([centre[0] - half, centre[1] - half, centre[0] + half, centre[1] + half])
-    found: list[Detection] = []
+    windows = []
     for x0, y0, x1, y1 in _merge(np.asarray(boxes)):
         u0 = max(0, int(np.floor(x0 / align)) * align)
         v0 = max(0, int(np.floor(y0 / align)) * align)
         u1, v1 = min(w, int(np.ceil(x1))), min(h, int(np.ceil(y1)))
         if u1 <= u0 or v1 <= v0:
             return None
-        window = to_grey(frame[v0:v1, u0:u1])
-        dets, _ = _detect_grey(window, *options, levels)
-        offset = np.array([u0, v0], dtype=np.float64)
-        found += [Detection(d.tag_id, d.corners + offset, d.hamming, d.quality) for d in dets]
+        windows.append((u0, v0, u1, v1))
+    # one grey crop holding all windows; candidates of all windows verified together
+    bu0, bv0 = min(b[0] for b in windows), min(b[1] for b in windows)
+    bu1, bv1 = max(b[2] for b in windows), max(b[3] for b in windows)
+    grey = to_grey(frame[bv0:bv1, bu0:bu1])
+    book, threshold, min_side_px, max_errors, refine = options
+    quads = [
+        _search(grey[v0 - bv0 : v1 - bv0, u0 - bu0 : u1 - bu0], threshold, min_side_px, levels)[0]
+        + np.array([u0 - bu0, v0 - bv0], dtype=np.float64)
+        for u0, v0, u1, v1 in windows
+    ]
+    dets = _verify(grey, np.concatenate(quads), book, min_side_px, max_errors, refine,
+                   levels.sigma)
+    offset = np.array([bu0, bv0], dtype=np.float64)
+    found = [Detection(d.tag_id, d.corners + offset, d.hamming, d.quality) for d in dets]
     if not set(history) <= {d.tag_id for d in found}:
         return None
-    best: dict[int, Detection] = {}
-    for d in found:
-        if d.tag_id not in best or d.quality > best[d.tag_id].quality:
-            best[d.tag_id] = d
-    return sorted(best.values(), key=lambda d: d.tag_id)
+    return found
 
 
 def _merge(boxes: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -53,12 +53,12 @@ COM_COLOUR = (30, 120, 255)
 HEAD_COLOUR = (255, 60, 60)
 TEMPLATE_COLOUR = (255, 200, 0)
 
-# name -> (entity under plots/, label, colour, candidate kinematics columns)
+# entity under plots/ -> (label, colour, column of the kinematics table)
 SERIES = {
-    "speed": ("speed (m/s)", (30, 120, 255), ("speed_m_s", "com_speed_m_s", "v_m_s")),
-    "pitch": ("pitch (deg)", (230, 120, 20), ("pitch_deg",)),
-    "pitch_rate": ("pitch rate (deg/s)", (170, 60, 200), ("pitch_rate_deg_s", "omega_deg_s")),
-    "head_height": ("head height (m)", (215, 50, 40), ("head_z_m", "head_height_m")),
+    "speed": ("speed (m/s)", (30, 120, 255), "speed_m_s"),
+    "pitch": ("pitch (deg)", (230, 120, 20), "pitch_deg"),
+    "pitch_rate": ("pitch rate (deg/s)", (170, 60, 200), "pitch_rate_deg_s"),
+    "head_height": ("head height (m)", (215, 50, 40), "head_z_m"),
 }
 
 
@@ -189,10 +189,10 @@ def _time_index(frames: NDArray, fps: float) -> list[rr.TimeColumn]:
 
 def _log_cameras(rec: rr.RecordingStream, cameras: Sequence[Camera],
                  config: PipelineConfig) -> None:
-    """Each camera's pose and pinhole; its frustum reaches halfway to the track origin."""
+    """Each camera's pose and pinhole; its frustum reaches 30 % of the way to the track origin."""
     for cam in cameras:
         R, centre = camera_in_track(cam, config)
-        plane_m = 0.5 * float(np.linalg.norm(centre))
+        plane_m = 0.3 * float(np.linalg.norm(centre))
         entity = f"world/cameras/{cam.name}"
         K = cam.K.copy()
         K[:2, 2] += HALF_PIXEL
@@ -331,8 +331,8 @@ def _log_tags(rec: rr.RecordingStream, poses: pd.DataFrame, config: PipelineConf
 def finite_difference_kinematics(body: pd.DataFrame) -> pd.DataFrame:
     """Simple kinematics by central differences of the body table (no smoothing).
 
-    Speed is that of the CoM, pitch rate the derivative of ``pitch_deg``, head height is
-    ``head_z_m``; NaN where a neighbouring frame is missing.
+    ``speed_m_s`` is the horizontal CoM speed, ``pitch_rate_deg_s`` the derivative of
+    ``pitch_deg``, ``head_z_m`` the head height (the columns of the kinematics table).
     """
     t = body.time_s.to_numpy(float)
     out = pd.DataFrame({"frame": body.frame.to_numpy(np.int64), "time_s": t})
@@ -340,7 +340,7 @@ def finite_difference_kinematics(body: pd.DataFrame) -> pd.DataFrame:
         out["speed_m_s"] = np.nan
         out["pitch_rate_deg_s"] = np.nan
     else:
-        com = body[["com_x_m", "com_y_m", "com_z_m"]].to_numpy(float)
+        com = body[["com_x_m", "com_y_m"]].to_numpy(float)
         out["speed_m_s"] = np.linalg.norm(np.gradient(com, t, axis=0), axis=1)
         out["pitch_rate_deg_s"] = np.gradient(body.pitch_deg.to_numpy(float), t)
     out["pitch_deg"] = body.pitch_deg.to_numpy(float)
@@ -348,36 +348,25 @@ def finite_difference_kinematics(body: pd.DataFrame) -> pd.DataFrame:
     return out
 
 
-def _series_values(kinematics: pd.DataFrame | None, fallback: pd.DataFrame,
-                   candidates: Sequence[str], fps: float) -> tuple[NDArray, NDArray]:
-    """(frames, values) of the first candidate column found, finite values only."""
-    for table in (kinematics, fallback):
-        if table is None:
-            continue
-        for col in candidates:
-            if col in table.columns:
-                frames = (table.frame.to_numpy(np.int64) if "frame" in table.columns
-                          else np.rint(table.time_s.to_numpy(float) * fps).astype(np.int64))
-                values = table[col].to_numpy(float)
-                keep = np.isfinite(values)
-                return frames[keep], values[keep]
-    return np.zeros(0, np.int64), np.zeros(0)
-
-
 def _log_series(rec: rr.RecordingStream, body: pd.DataFrame, kinematics: pd.DataFrame | None,
                 fps: float) -> None:
+    """One plot per series, from ``kinematics`` where it has the column, else from ``body``."""
     fallback = finite_difference_kinematics(body)
-    for name, (label, colour, candidates) in SERIES.items():
+    for name, (label, colour, column) in SERIES.items():
+        table = kinematics if kinematics is not None and column in kinematics else fallback
+        frames = (table.frame.to_numpy(np.int64) if "frame" in table
+                  else np.rint(table.time_s.to_numpy(float) * fps).astype(np.int64))
+        values = table[column].to_numpy(float)
+        keep = np.isfinite(values)
         entity = f"plots/{name}"
         rec.log(entity, rr.SeriesLines(colors=[colour], names=[label], widths=[1.5]), static=True)
-        frames, values = _series_values(kinematics, fallback, candidates, fps)
-        rec.send_columns(entity, indexes=_time_index(frames, fps),
-                         columns=rr.Scalars.columns(scalars=values))
+        rec.send_columns(entity, indexes=_time_index(frames[keep], fps),
+                         columns=rr.Scalars.columns(scalars=values[keep]))
 
 
 def _info_markdown(trial_name: str, trial_info: Mapping[str, Any] | None,
                    warnings: Sequence[str]) -> str:
-    lines = [f"# {trial_name}", ""]
+    lines = [f"**{trial_name}**", ""]
     if trial_info:
         lines += ["| | |", "|---|---|"]
         for key, value in trial_info.items():
@@ -418,12 +407,16 @@ def trial_blueprint(camera_names: Sequence[str], *,
         collapse_panels=True)
 
 
-def default_eye(near_length_m: float, gap_length_m: float | None
+def default_eye(config: PipelineConfig, gap_length_m: float | None, height_m: float
                 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """A 3-D viewpoint to the right of the approach and above it, looking at the gap."""
+    """A 3-D viewpoint on the right of the approach, framing the gap up to ``height_m``.
+
+    Returns ``(position, look_target)`` in the track frame.
+    """
     gap = gap_length_m if gap_length_m is not None and math.isfinite(gap_length_m) else 0.0
-    target = np.array([gap / 2, 0.0, 0.0])
-    return target + near_length_m * np.array([-0.5, -2.2, 1.4]), target
+    reach = max(height_m, 4 * config.body.template.length_m)
+    target = np.array([gap / 2, 0.0, 0.35 * height_m])
+    return target + reach * np.array([-0.45, -1.1, 0.25]), target
 
 
 def _save(path: Path, blueprint: rrb.Blueprint, name: str,
@@ -469,10 +462,12 @@ def write_recording(path: str | Path, *, cameras: Sequence[Camera], config: Pipe
     result : the trial's ``detections``, ``poses`` and ``body`` tables.
     trial_name : shown as the recording's name.
     gap_length_m : gap length (``inf`` for a cliff; ``None``: unknown, near side only).
-    kinematics : per-frame table with ``frame`` (or ``time_s``) and any of ``speed_m_s``,
-        ``pitch_deg``, ``pitch_rate_deg_s``, ``head_z_m``; missing series are computed by
-        finite differences of the body table.
-    trial_info : outcome and initial conditions, shown as a table.
+    kinematics : per-frame table (``kinematics.parquet``: ``frame`` or ``time_s`` and any of
+        ``speed_m_s``, ``pitch_deg``, ``pitch_rate_deg_s``, ``head_z_m``); default
+        ``result.kinematics`` if it has one. Missing series are finite differences of the
+        body table (:func:`finite_difference_kinematics`).
+    trial_info : outcome and initial conditions, shown as a table; default the first row
+        of ``result.trial`` if it has one.
     template_head_path : (N, 2) template-predicted head path, columns x and z (m, track
         frame), drawn at the measured head's median y.
 
@@ -502,6 +497,10 @@ def write_recording(path: str | Path, *, cameras: Sequence[Camera], config: Pipe
     near = max(2 * b, b - xs.min())
     far = max(2 * b, xs.max() + b - gap)
     warnings = list(getattr(result, "warnings", []))
+    if kinematics is None:
+        kinematics = getattr(result, "kinematics", None)
+    if trial_info is None and getattr(result, "trial", None) is not None and len(result.trial):
+        trial_info = result.trial.iloc[0].to_dict()
 
     def log(rec: rr.RecordingStream, work: Path) -> None:
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
@@ -528,7 +527,9 @@ def write_recording(path: str | Path, *, cameras: Sequence[Camera], config: Pipe
         rec.log("trial/info", rr.TextDocument(_info_markdown(trial_name, trial_info, warnings),
                                               media_type=rr.MediaType.MARKDOWN), static=True)
 
-    blueprint = trial_blueprint([c.name for c in cameras], eye=default_eye(near, gap_length_m))
+    top = max([camera_in_track(c, config)[1][2] for c in cameras] + [0.0])
+    blueprint = trial_blueprint([c.name for c in cameras],
+                                eye=default_eye(config, gap_length_m, top))
     return _save(path, blueprint, trial_name, log)
 
 
@@ -589,7 +590,7 @@ def write_session_recording(path: str | Path,
         rec.log("session/trials", rr.TextDocument("# Trials\n\n" + "\n".join(rows) + "\n",
                                                   media_type=rr.MediaType.MARKDOWN), static=True)
 
-    eye = default_eye(near, gap)
+    eye = default_eye(config, gap, 0.0)
     blueprint = rrb.Blueprint(
         rrb.Horizontal(
             rrb.Spatial3DView(origin="world", name="head paths",

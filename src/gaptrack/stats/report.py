@@ -1,0 +1,72 @@
+"""``gaptrack summarize`` and ``gaptrack export``: a session's statistics, figures, tables."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from gaptrack.errors import ConfigError
+from gaptrack.io.atomic import check_writable, write_atomic
+from gaptrack.stats import figures
+from gaptrack.stats.summary import load_session, logistic_regression, traversal_by_gap
+
+EXPORT_FORMATS = ("csv", "parquet", "xlsx")
+
+
+def summarize(outputs: Sequence[str | Path], report: str | Path, *, body_length_m: float,
+              force: bool = False) -> dict:
+    """Write per-gap probabilities, the regression, all trial rows and the figures."""
+    report = Path(report)
+    trials, kinematics = load_session(outputs)
+    files = {name: report / name for name in ("by_gap.csv", "regression.csv", "trials.csv",
+                                              "summary.md")}
+    for path in files.values():
+        check_writable(path, force=force)
+    by_gap = traversal_by_gap(trials, body_length_m)
+    regression, note = logistic_regression(trials)
+    write_atomic(files["by_gap.csv"], lambda p: by_gap.to_csv(p, index=False))
+    write_atomic(files["regression.csv"], lambda p: regression.to_csv(p, index=False))
+    write_atomic(files["trials.csv"], lambda p: trials.to_csv(p, index=False))
+    made = [*files.values()]
+    if len(by_gap):
+        made += figures.probability_figure(by_gap, report / "traversal_probability")
+    made += figures.reach_figure(trials, body_length_m, report / "maximal_gap")
+    made += figures.profile_figure(trials, kinematics, body_length_m, report / "profiles")
+    ok = trials[trials.status == "ok"]
+    lines = [f"# Session summary ({len(trials)} trials, {len(ok)} accepted)", "",
+             "## Rejected", "", *(f"- {r.trial}: {r.reason}"
+                                  for r in trials[trials.status != "ok"].itertuples()), "",
+             "## Traversal probability by gap (95 % Wilson interval on pooled trials)", "",
+             by_gap.round(3).to_markdown(index=False) if len(by_gap) else "(no finite gaps)",
+             "", "## Logistic regression", "", note, "",
+             regression.round(4).to_markdown(index=False) if len(regression) else ""]
+    write_atomic(files["summary.md"], lambda p: p.write_text("\n".join(lines) + "\n"))
+    return {"trials": len(trials), "accepted": len(ok), "files": [str(f) for f in made],
+            "regression": note}
+
+
+def export(outputs: Sequence[str | Path], folder: str | Path, *, fmt: str = "csv",
+           force: bool = False) -> list[Path]:
+    """Trial rows and every trial's kinematics (with a ``trial`` column) for spreadsheets."""
+    if fmt not in EXPORT_FORMATS:
+        raise ConfigError(f"unknown export format {fmt!r}",
+                          hint=f"choose one of {', '.join(EXPORT_FORMATS)}")
+    folder = Path(folder)
+    trials, kinematics = load_session(outputs)
+    kin = pd.concat([k.assign(trial=name)[["trial", *k.columns]]
+                     for name, k in kinematics.items()], ignore_index=True) \
+        if kinematics else pd.DataFrame()
+    trials = trials.replace({np.inf: np.nan}) if fmt == "xlsx" else trials
+    out = []
+    for name, table in (("trials", trials), ("kinematics", kin)):
+        path = folder / f"{name}.{fmt}"
+        check_writable(path, force=force)
+        writer = {"csv": lambda p, t=table: t.to_csv(p, index=False),
+                  "parquet": lambda p, t=table: t.to_parquet(p, index=False),
+                  "xlsx": lambda p, t=table: t.to_excel(p, index=False)}[fmt]
+        write_atomic(path, writer)
+        out.append(path)
+    return out
