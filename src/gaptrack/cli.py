@@ -191,6 +191,7 @@ def simulate(
     noise: Annotated[float, typer.Option(help="Sensor noise sigma, grey levels.")] = 2.0,
     supersample: Annotated[int, typer.Option(help="Antialiasing samples per pixel axis.")] = 3,
     seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
+    jobs: Annotated[int, typer.Option(help="Trials rendered in parallel.")] = 1,
     force: Annotated[bool, typer.Option("--force", help="Overwrite an existing session.")] = False,
 ) -> None:
     """Render a synthetic session: calibration images, trial videos, truth and a config."""
@@ -218,7 +219,8 @@ def simulate(
         bar.update(task, description=f"rendering {trial}", completed=done, total=total)
 
     with bar:
-        simulate_session(studio, trials, output, settings=settings, force=force, progress=update)
+        simulate_session(studio, trials, output, settings=settings, force=force, progress=update,
+                         jobs=jobs)
     typer.echo(f"wrote {studio.name} session ({len(trials)} trial(s)) to {output}")
 
 

@@ -254,8 +254,12 @@ def _imwrite(cv2, path: Path, image: NDArray) -> None:
 
 def simulate_session(preset: StudioPreset, trials: Sequence[tuple[str, TrialSpec]], out: Path,
                      *, settings: RenderSettings | None = None, force: bool = False,
-                     progress: Progress | None = None) -> Path:
-    """Write a complete studio session (see the module docstring); returns ``out``."""
+                     progress: Progress | None = None, jobs: int = 1) -> Path:
+    """Write a complete studio session (see the module docstring); returns ``out``.
+
+    With ``jobs > 1`` trials render in that many worker processes (progress is then
+    reported per finished trial).
+    """
     settings = settings or RenderSettings()
     out = Path(out)
     config = out / "session.toml"
@@ -273,9 +277,22 @@ def simulate_session(preset: StudioPreset, trials: Sequence[tuple[str, TrialSpec
                                      force=True)
     write_cameras(cameras, out / "truth" / "cameras.parquet")
     write_table(calib_truth, out / "truth" / "calibration_corners.parquet", TRUTH_CORNERS)
-    for name, spec in trials:
-        render_trial(preset, spec, out / "trials" / name, name, cameras, settings, progress,
-                     force=True)
+    if jobs <= 1:
+        for name, spec in trials:
+            render_trial(preset, spec, out / "trials" / name, name, cameras, settings,
+                         progress, force=True)
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn")) as pool:
+            futures = {pool.submit(render_trial, preset, spec, out / "trials" / name, name,
+                                   cameras, settings, None, True): (name, spec)
+                       for name, spec in trials}
+            for done, fut in enumerate(as_completed(futures), 1):
+                fut.result()
+                if progress:
+                    progress(futures[fut][0], done, len(trials))
     write_atomic(config, lambda p: p.write_text(_session_toml(preset, trials, cameras,
                                                                placement)), force=True)
     return out

@@ -73,6 +73,7 @@ __all__ = ["Detection", "detect", "to_grey"]
 _BLOCK = 13  # adaptive-threshold neighbourhood at the search scale, px
 _MIN_C = 6.0  # smallest adaptive-threshold offset, grey levels
 _SUB = np.array([-0.25, 0.0, 0.25])  # sample offsets inside a cell, cells
+_CENTRE = np.array([0.0])  # cell centres only (the cheap ring test)
 _EDGE_T = np.linspace(0.12, 0.88, 16)  # sample positions along a side (fraction)
 _PROFILE_U = np.linspace(-1.0, 1.0, 17)  # samples along each edge-normal profile
 _CONVERGED = 0.01  # corner step below which refinement stops, px
@@ -167,10 +168,10 @@ def to_grey(image: NDArray) -> NDArray[np.uint8]:
 
 def _noise_sigma(grey: NDArray[np.uint8]) -> float:
     """Robust pixel-noise estimate from adjacent-pixel differences, grey levels."""
-    rows = grey[:: max(1, grey.shape[0] // 128)].astype(np.int16)
-    diff = np.abs(np.diff(rows, axis=1)).ravel()
-    if diff.size == 0:
+    rows = grey[:: max(1, grey.shape[0] // 128)]
+    if rows.shape[1] < 2:
         return 0.0
+    diff = cv2.absdiff(rows[:, 1:], rows[:, :-1]).ravel()
     cdf = np.cumsum(np.bincount(diff, minlength=256))
     mad = float(np.searchsorted(cdf, 0.5 * cdf[-1]))
     return 1.4826 * mad / np.sqrt(2.0)
@@ -238,10 +239,11 @@ def _candidates(
         return np.empty((0, 4, 2))
     min_side = min_side_px / scale
     min_len = 2.6 * min_side
+    lengths = np.fromiter(map(len, contours), dtype=np.int64, count=len(contours))
     quads = [
         approx
-        for i in np.flatnonzero(hierarchy[0, :, 3] < 0)
-        if (approx := _quad(contours[i], min_len)) is not None
+        for i in np.flatnonzero((hierarchy[0, :, 3] < 0) & (lengths >= min_len))
+        if (approx := _quad(contours[i])) is not None
     ]
     if not quads:
         return np.empty((0, 4, 2))
@@ -256,10 +258,8 @@ def _candidates(
     return scale * (q + 0.5) - 0.5
 
 
-def _quad(contour: NDArray[np.int32], min_len: float) -> NDArray[np.int32] | None:
-    """Convex 4-vertex polygon approximating a contour of at least ``min_len`` points."""
-    if len(contour) < min_len:
-        return None
+def _quad(contour: NDArray[np.int32]) -> NDArray[np.int32] | None:
+    """Convex 4-vertex polygon approximating a contour, or None."""
     approx = cv2.approxPolyDP(contour, 0.04 * len(contour) + 0.5, True)
     if len(approx) != 4 or not cv2.isContourConvex(approx):
         return None
@@ -330,13 +330,14 @@ def _refine(
     for it in range(max_ring_passes + 1):
         qa = q[active]
         p, w = _edge_points(grey, qa, ring_first[active] | (it > 0))
-        w = w * (w > 0.3 * np.median(w, axis=2, keepdims=True))
+        w = w * (w > 0.3 * _median16(w))
         normal, dist = _fit_lines(p, w)
-        # drop outliers (occlusion, clutter) and refit
-        resid = np.abs((p * normal[:, :, None, :]).sum(-1) - dist[..., None])
-        mad = np.median(resid, axis=2, keepdims=True)
-        w = w * (resid <= np.maximum(3.0 * 1.4826 * mad, 0.3))
-        normal, dist = _fit_lines(p, w)
+        # drop outliers (occlusion, clutter) and refit if any
+        resid = np.abs(p[..., 0] * normal[..., :1] + p[..., 1] * normal[..., 1:] - dist[..., None])
+        outlier = (resid > np.maximum(3.0 * 1.4826 * _median16(resid), 0.3)) & (w > 0)
+        if outlier.any():
+            w = np.where(outlier, 0.0, w)
+            normal, dist = _fit_lines(p, w)
         new = _intersect(normal, dist)
         cell = _side_lengths(qa).min(1) / TAG_CELLS
         good = np.isfinite(new).all((1, 2)) & (w > 0).sum(2).min(1).astype(bool)
@@ -354,6 +355,13 @@ def _refine(
     # a true tag converges; a quad locked onto other structure keeps drifting
     ok &= move < np.maximum(0.15, 0.02 * _side_lengths(q).min(1) / TAG_CELLS)
     return q, ok
+
+
+def _median16(x: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Median over the last axis of length ``_EDGE_T.size`` (even), keeping the axis."""
+    k = _EDGE_T.size // 2
+    part = np.partition(x, (k - 1, k), axis=-1)
+    return 0.5 * (part[..., k - 1 : k] + part[..., k : k + 1])
 
 
 def _edge_points(
@@ -427,10 +435,13 @@ def _ring_edge_points(
 
 def _apply(hom: NDArray[np.float64], pts: NDArray[np.float64]) -> NDArray[np.float64]:
     """Apply homographies (N, 3, 3) to points (N, ..., 2) in cell coordinates."""
-    flat = pts.reshape(pts.shape[0], -1, 2)
-    out = flat @ hom[:, :2, :2].transpose(0, 2, 1) + hom[:, None, :2, 2]
-    den = flat @ hom[:, 2, :2, None] + hom[:, None, 2, 2:]
-    return (out / den).reshape(pts.shape)
+    h = hom.reshape(len(hom), 9, *([1] * (pts.ndim - 2)))
+    x, y = pts[..., 0], pts[..., 1]
+    den = h[:, 6] * x + h[:, 7] * y + h[:, 8]
+    out = np.empty(np.broadcast_shapes(pts.shape, (len(hom), *pts.shape[1:])))
+    out[..., 0] = (h[:, 0] * x + h[:, 1] * y + h[:, 2]) / den
+    out[..., 1] = (h[:, 3] * x + h[:, 4] * y + h[:, 5]) / den
+    return out
 
 
 def _fit_lines(
@@ -471,18 +482,22 @@ _RING_WHITE[1:-1, 1:-1] = True
 _RING_WHITE[2:-2, 2:-2] = False
 
 
-def _cell_means(grey: NDArray[np.uint8], quads: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Mean of 3x3 samples in the central half of each cell, shape (N, 9, 9)."""
-    g = (np.arange(TAG_CELLS)[:, None] + 0.5 + _SUB[None, :]).ravel()  # (27,)
+def _cell_means(
+    grey: NDArray[np.uint8], quads: NDArray[np.float64], sub: NDArray[np.float64] = _SUB
+) -> NDArray[np.float64]:
+    """Mean of samples at offsets ``sub`` x ``sub`` around each cell centre, (N, 9, 9)."""
+    k = sub.size
+    g = (np.arange(TAG_CELLS)[:, None] + 0.5 + sub[None, :]).ravel()
     gx, gy = np.meshgrid(g, g)
-    src = np.broadcast_to(np.stack([gx, gy], axis=-1), (len(quads), *gx.shape, 2))
-    vals = _sample(grey, _apply(_homographies(quads), src)).astype(np.float64)  # (N, 27, 27)
-    return vals.reshape(-1, TAG_CELLS, 3, TAG_CELLS, 3).mean(axis=(2, 4))
+    src = np.stack([gx, gy], axis=-1)[None]  # (1, 9k, 9k, 2)
+    vals = _sample(grey, _apply(_homographies(quads), src)).astype(np.float64)
+    return vals.reshape(-1, TAG_CELLS, k, TAG_CELLS, k).mean(axis=(2, 4))
 
 
 def _plausible(grey: NDArray[np.uint8], quads: NDArray[np.float64]) -> NDArray[np.bool_]:
-    """Cheap ring test on unrefined quads (N, 4, 2): most ring cells on the right side."""
-    cells = _cell_means(grey, quads)
+    """Cheap ring test on unrefined quads (N, 4, 2): most ring cells (centre samples) on
+    the right side of the midpoint of the ring means."""
+    cells = _cell_means(grey, quads, _CENTRE)
     black, white = cells[:, _RING_BLACK], cells[:, _RING_WHITE]
     thr = 0.5 * (black.mean(1) + white.mean(1))[:, None]
     return ((black < thr).mean(1) >= 0.75) & ((white > thr).mean(1) >= 0.75)
@@ -641,10 +656,11 @@ def _decode(
     bits = (code_margin > 0).astype(np.uint8)
     decoded = codebook.decode_many(bits, max_errors)
     found: list[tuple[float, int, Detection]] = []
-    for k, dec, m, cm in zip(idx, decoded, margin[idx], code_margin, strict=True):
+    printed = printed_code([dec.tag_id if dec.valid else 1 for dec in decoded])
+    for k, dec, m, cm, code in zip(idx, decoded, margin[idx], code_margin, printed, strict=True):
         if not dec.valid:
             continue
-        expected = np.rot90(printed_code(dec.tag_id), dec.rotation)
+        expected = np.rot90(code, dec.rotation)
         signed = np.where(expected == 1, cm, -cm)
         if dec.hamming and (signed.min() < -0.5 or ring_wrong[k]):
             continue  # never flip a confidently read bit, nor any bit of a defective ring
