@@ -151,6 +151,57 @@ def test_bit_errors_corrected_but_never_a_wrong_id():
             assert all(d.tag_id == tag_id for d in found)
 
 
+def test_tag_darker_than_its_surroundings():
+    """A tag in shade on bright ground: its white margin is darker than the local mean,
+    joins the black ring in the binary image, and the outline must be cut back by 9/11."""
+    rng = np.random.default_rng(4)
+    for _ in range(12):
+        side = rng.uniform(16, 60)
+        tag_id = int(rng.choice(IDS))
+        n = int(2 * side + 40)
+        corners = square(rng, side, (n / 2, n / 2), rng.uniform(0, 6.3), 0.08)
+        img = render(tag_id, corners, np.full((n, n), 200.0), black=10.0, white=90.0)
+        found = detect(finish(img, rng, 2.0, 0.6))
+        assert [d.tag_id for d in found] == [tag_id]
+        assert np.abs(found[0].corners - corners).max() < 0.5
+
+
+def _cell_centre(corners: np.ndarray, col: float, row: float) -> tuple[int, int]:
+    hom = cv2.getPerspectiveTransform(
+        np.array([[0, 0], [9, 0], [9, 9], [0, 9]], np.float32), corners.astype(np.float32)
+    )
+    u, v = cv2.perspectiveTransform(np.array([[[col, row]]], np.float32), hom)[0, 0]
+    return round(float(u)), round(float(v))
+
+
+def test_one_occluded_ring_cell_is_tolerated_but_never_with_a_corrected_bit():
+    rng = np.random.default_rng(21)
+    book = Codebook.named("rotation-safe")
+    ids = code_list("rotation-safe")
+    for _ in range(6):
+        tag_id = int(rng.choice(ids))
+        corners = square(rng, 60, (60, 60), rng.uniform(0, 6.3), 0.03)
+        clean = render(tag_id, corners, np.full((120, 120), 150.0))
+        # a corner of the black ring hidden by grey ground (a tag dipping below it)
+        occluded = clean.copy()
+        u, v = _cell_centre(corners, 0.5, 0.5)
+        occluded[v - 3 : v + 4, u - 3 : u + 4] = 150.0
+        (d,) = detect(finish(occluded, rng, 2.0), codebook=book)
+        assert d.tag_id == tag_id and d.hamming == 0 and d.quality < 0.5
+        # a second defect: a flipped code bit is not corrected on a defective ring
+        u, v = _cell_centre(corners, 4.5, 4.5)
+        patch = occluded[v - 1 : v + 2, u - 1 : u + 2]
+        occluded[v - 1 : v + 2, u - 1 : u + 2] = np.where(patch.mean() > 125, 20.0, 230.0)
+        assert all(d.tag_id == tag_id and d.hamming == 0
+                   for d in detect(finish(occluded, rng, 2.0), codebook=book))
+        # two hidden ring corners: not a tag
+        u, v = _cell_centre(corners, 8.5, 8.5)
+        two = clean.copy()
+        for uu, vv in (_cell_centre(corners, 0.5, 0.5), (u, v)):
+            two[vv - 3 : vv + 4, uu - 3 : uu + 4] = 150.0
+        assert detect(finish(two, rng, 2.0), codebook=book) == []
+
+
 def test_no_false_positives_on_noise_and_texture():
     rng = np.random.default_rng(5)
     books = [Codebook.named("master"), Codebook.named("rotation-safe")]

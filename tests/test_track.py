@@ -12,6 +12,7 @@ from gaptrack.synth.studio import RenderSettings, render_trial
 from gaptrack.synth.trial import TrialSpec
 from gaptrack.tags.detect import detect
 from gaptrack.tags.track import track
+from tests.test_detect import IDS, finish, render, square
 
 
 @pytest.fixture(scope="module")
@@ -41,6 +42,26 @@ def test_track_recovers_a_lost_tag_and_accepts_any_iterable(trial_frames):
     out = list(track(iter(frames), redetect_every=100))
     assert [len(d) for d in out] == [1, 1, 1, 0, 1, 1, 1]
     np.testing.assert_allclose(out[4][0].corners, detect(frames[4])[0].corners, atol=0.01)
+
+
+def test_windows_of_several_tags_match_full_frame_detection():
+    """Three drifting tags, two of them close enough for their windows to merge; the
+    candidates of all windows are verified in one batch."""
+    rng = np.random.default_rng(8)
+    ids = [int(i) for i in IDS[[5, 700, 3000]]]
+    base = [square(rng, side, centre, rng.uniform(0, 6.3), 0.05)
+            for side, centre in ((40, (90, 100)), (24, (150, 110)), (60, (300, 200)))]
+    frames = []
+    for k in range(8):
+        img = np.full((300, 420), 170.0)
+        for tag_id, corners in zip(ids, base, strict=True):
+            img = render(tag_id, corners + k * np.array([0.6, -0.35]), img)
+        frames.append(finish(img, rng, 2.0, 0.5))
+    for frame, dets in zip(frames, track(frames, redetect_every=8), strict=True):
+        full = detect(frame)
+        assert [d.tag_id for d in dets] == [d.tag_id for d in full] == sorted(ids)
+        for a, b in zip(full, dets, strict=True):
+            np.testing.assert_allclose(b.corners, a.corners, atol=0.01)
 
 
 @pytest.mark.parametrize("kwargs", [{"redetect_every": 0}, {"redetect_every": 2.5},

@@ -24,6 +24,7 @@ from gaptrack.io.cameras import read_cameras
 from gaptrack.io.media import VideoWriter, iter_frames
 from gaptrack.reconstruct.run import reconstruct_trial
 from gaptrack.viz import (
+    find_recordings,
     finite_difference_kinematics,
     viewer_command,
     write_recording,
@@ -263,9 +264,20 @@ def test_non_h264_video_is_reencoded(tmp_path):
     with av.open(str(out)) as container:
         assert container.streams.video[0].codec_context.name == "h264"
         assert sum(1 for _ in container.decode(video=0)) == 5
+    stamps = rr.AssetVideo(path=out).read_frame_timestamps_nanos()
+    np.testing.assert_allclose(stamps - stamps[0], np.arange(5) * 1e9 / 50.0, atol=1e3)
 
 
-def test_viewer_command():
+def test_viewer_command_and_finding_recordings(tmp_path):
     assert viewer_command("a.rrd")[-1] == "a.rrd"
-    web = viewer_command("a.rrd", web=True, port=9123)
+    web = viewer_command(["a.rrd", "b.rrd"], web=True, port=9123)
+    assert web[3:5] == ["a.rrd", "b.rrd"]
     assert "--web-viewer" in web and web[web.index("--web-viewer-port") + 1] == "9123"
+    for name in ("t1", "t2"):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "recording.rrd").write_bytes(b"")
+    assert find_recordings(tmp_path) == [tmp_path / "t1" / "recording.rrd",
+                                         tmp_path / "t2" / "recording.rrd"]
+    assert find_recordings(tmp_path / "t1") == [tmp_path / "t1" / "recording.rrd"]
+    with pytest.raises(InputError):
+        find_recordings(tmp_path / "t3")

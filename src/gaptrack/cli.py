@@ -392,6 +392,13 @@ def reconstruct(
     ] = None,
     jobs: Annotated[int | None, typer.Option(help="Worker processes (default: all cores).")] = (
         None),
+    gap_length_m: Annotated[
+        float | None,
+        typer.Option(help="Single trial: gap length (inf: cliff) for kinematics and outcome."),
+    ] = None,
+    recording: Annotated[
+        bool, typer.Option("--recording/--no-recording", help="Write recording.rrd (rerun).")
+    ] = True,
     force: Annotated[bool, typer.Option("--force", help="Overwrite existing results.")] = False,
 ) -> None:
     """Detect tags and reconstruct tag and body poses (track frame): one trial, or a session."""
@@ -412,7 +419,8 @@ def reconstruct(
 
         with bar:
             statuses = reconstruct_session(cfg, output, calibration=calibration, force=force,
-                                           jobs=jobs, progress=trial_progress)
+                                           jobs=jobs, progress=trial_progress,
+                                           recording=recording)
         for st in statuses:
             colour = typer.colors.GREEN if st.status == "ok" else typer.colors.RED
             typer.secho(f"{st.trial}: {st.status}" + (f" ({st.message})" if st.message else ""),
@@ -425,14 +433,25 @@ def reconstruct(
         return
     if calibration is None:
         raise typer.BadParameter("give --calibration for a single trial's videos")
-    for name in ("detections", "poses", "body"):
-        check_writable(output / f"{name}.parquet", force=force)
+    names = ["detections.parquet", "poses.parquet", "body.parquet"]
+    if gap_length_m is not None:
+        names += ["kinematics.parquet", "trial.parquet"]
+    for name in names + (["recording.rrd"] if recording else []):
+        check_writable(output / name, force=force)
     cameras = read_calibration(calibration)
     with bar:
-        result = reconstruct_trial(videos, cameras, cfg, jobs=jobs, progress=update)
+        result = reconstruct_trial(videos, cameras, cfg, jobs=jobs, progress=update,
+                                   gap_length_m=gap_length_m, trial_name=output.name)
     for warning in result.warnings:
         typer.secho(f"warning: {warning}", err=True, fg=typer.colors.YELLOW)
     write_trial(result, output, force=force)
+    if recording:
+        from gaptrack.tags.run import camera_name
+        from gaptrack.viz import write_recording
+
+        write_recording(output / "recording.rrd", cameras=cameras, config=cfg,
+                        videos={camera_name(v): v for v in videos}, result=result,
+                        trial_name=output.name, gap_length_m=gap_length_m)
     seen = int((result.body.n_cameras > 0).sum())
     typer.echo(f"{len(result.detections)} detections; body seen in {seen} of "
                f"{len(result.body)} frames -> {output}")
@@ -565,8 +584,9 @@ def summarize(
     from gaptrack.config import load_config
     from gaptrack.stats.report import summarize as run
 
-    body = load_config(config).body
-    result = run(outputs, output, body_length_m=body.template.length_m, force=force)
+    cfg = load_config(config)
+    result = run(outputs, output, body_length_m=cfg.body.template.length_m, force=force,
+                 config=cfg)
     typer.echo(f"{result['accepted']} of {result['trials']} trials accepted; "
                f"regression: {result['regression']}; report in {output}")
 
@@ -584,3 +604,18 @@ def export(
 
     for path in run(outputs, output, fmt=fmt, force=force):
         typer.echo(f"wrote {path}")
+
+
+@app.command()
+@reports_errors
+def view(
+    out: Annotated[Path, typer.Argument(help="Output folder or .rrd file.")],
+    web: Annotated[bool, typer.Option("--web", help="Serve the web viewer on localhost.")] = (
+        False),
+    port: Annotated[int, typer.Option(help="Web viewer port.")] = 9090,
+) -> None:
+    """Open a trial's (or a session's) rerun recording in the viewer."""
+    from gaptrack.viz import find_recordings
+    from gaptrack.viz import view as open_viewer
+
+    raise typer.Exit(open_viewer(find_recordings(out), web=web, port=port))

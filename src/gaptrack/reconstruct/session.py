@@ -61,14 +61,17 @@ def reconstruct_session(config: PipelineConfig, out: Path, *,
                         calibration: Path | None = None, force: bool = False,
                         jobs: int | None = None,
                         progress: Callable[[str, int, int], None] | None = None,
-                        ) -> list[TrialStatus]:
-    """Reconstruct every ``[[trial]]`` of ``config`` into ``out/<trial>/``."""
+                        recording: bool = True) -> list[TrialStatus]:
+    """Reconstruct every ``[[trial]]`` of ``config`` into ``out/<trial>/`` (with a rerun
+    ``recording.rrd`` each unless ``recording`` is False)."""
     if not config.trials:
         raise ConfigError("the config lists no [[trial]]", path=config.path,
                           hint="give the videos of one trial instead")
+    names = ["detections.parquet", "poses.parquet", "body.parquet"] + (
+        ["recording.rrd"] if recording else [])
     for trial in config.trials:
-        for name in ("detections", "poses", "body"):
-            check_writable(out / trial.name / f"{name}.parquet", force=force)
+        for name in names:
+            check_writable(out / trial.name / name, force=force)
     cameras = (read_calibration(calibration) if calibration is not None
                else session_calibration(config, out, force=force))
     statuses, rows = [], []
@@ -85,6 +88,14 @@ def reconstruct_session(config: PipelineConfig, out: Path, *,
                     lambda d, t, name=trial.name: progress(name, d, t)),
                 gap_length_m=gap, trial_name=trial.name, individual=trial.individual)
             write_trial(result, out / trial.name, force=force)
+            if recording:
+                from gaptrack.viz import write_recording
+
+                write_recording(out / trial.name / "recording.rrd", cameras=cameras,
+                                config=config, videos={c: v for c, v in
+                                                       zip(config.cameras, videos, strict=True)
+                                                       if v.exists()},
+                                result=result, trial_name=trial.name, gap_length_m=gap)
             if result.trial is not None:
                 rows.append(result.trial)
                 row = result.trial.iloc[0]

@@ -17,8 +17,9 @@ EXPORT_FORMATS = ("csv", "parquet", "xlsx")
 
 
 def summarize(outputs: Sequence[str | Path], report: str | Path, *, body_length_m: float,
-              force: bool = False) -> dict:
-    """Write per-gap probabilities, the regression, all trial rows and the figures."""
+              force: bool = False, config=None) -> dict:
+    """Write per-gap probabilities, the regression, all trial rows and the figures; with a
+    ``config`` also a session recording (every head path coloured by outcome)."""
     report = Path(report)
     trials, kinematics = load_session(outputs)
     files = {name: report / name for name in ("by_gap.csv", "regression.csv", "trials.csv",
@@ -44,6 +45,19 @@ def summarize(outputs: Sequence[str | Path], report: str | Path, *, body_length_
              "", "## Logistic regression", "", note, "",
              regression.round(4).to_markdown(index=False) if len(regression) else ""]
     write_atomic(files["summary.md"], lambda p: p.write_text("\n".join(lines) + "\n"))
+    if config is not None:
+        from gaptrack.io.tables import BODY, read_table
+        from gaptrack.viz import write_session_recording
+
+        paths = []
+        for out in map(Path, outputs):
+            paths += [out / "body.parquet"] if (out / "body.parquet").exists() else sorted(
+                out.glob("*/body.parquet"))
+        bodies = {p.parent.name: read_table(p, BODY) for p in paths}
+        runs = [(r.trial, bodies[r.trial], r.outcome) for r in ok.itertuples()
+                if r.trial in bodies]
+        if runs:
+            made.append(write_session_recording(report / "session.rrd", runs, config))
     return {"trials": len(trials), "accepted": len(ok), "files": [str(f) for f in made],
             "regression": note}
 

@@ -23,30 +23,37 @@ Algorithm
    boundaries of dark components (``RETR_CCOMP``, so tags on a dark insect, inside a
    hole of another component, are found) are approximated by polygons; convex
    quadrilaterals of plausible size and shape are candidates, and a cheap ring test on
-   the rough quad (most ring cells on the right side of the tag's own threshold) drops
-   most of the others before refinement.
+   the rough quad (the centres of most ring cells on the right side of the tag's own
+   threshold) drops most of the others before refinement. A tag darker than its
+   surroundings (in shade on bright ground) has a white margin that is itself dark
+   against the local mean, so its outline is the margin's, one cell too large on each
+   side: a quad failing the ring test is tried again cut back from 11 to 9 cells.
 3. **Sub-pixel corners.** A first pass finds the outer edge along image normals of the
    candidate's sides (centroid of the positive, dark-to-bright outward, derivative).
    Then, through the current homography and in tag coordinates, intensity profiles are
    sampled (bilinear, one ``cv2.remap`` for all candidates) across both edges of the
-   black ring at 16 points of each side, away from the corners. Blur erodes each edge's
-   derivative lobe on the ring side and pushes the two edge estimates apart by the same
-   amount, so their midpoint, the ring centre line, is unbiased; the outer edge is put
-   half a cell outside it. A weighted total-least-squares line with outlier rejection is
-   fitted per side and neighbouring lines are intersected. Such passes repeat, each quad
-   on its own, until no corner moves by more than 0.01 px (two to four passes), and quads
+   black ring at 16 points of each side, away from the corners (shrunk outlines start
+   here, as the outer-edge search would find the margin's outer edge). Blur erodes each
+   edge's derivative lobe on the ring side and pushes the two edge estimates apart by
+   the same amount, so their midpoint, the ring centre line, is unbiased; the outer
+   edge is put half a cell outside it. A weighted total-least-squares line with outlier rejection is
+   fitted per side (refitted without the outliers, if any) and neighbouring lines are
+   intersected. Such passes repeat, each quad on its own, until no corner moves by more
+   than 0.025 px (two to four ring passes; each step is about a quarter of the previous
+   one, so the remaining change is below 0.01 px), and quads
    that do not converge (locked onto other structure) are dropped. Using whole
    edges rather than the corner neighbourhood keeps corners accurate under blur, where
    ``cv2.cornerSubPix`` is pulled toward the tag.
 4. **Verification and bits.** A homography maps the refined corners to the 9x9 cell grid;
    3x3 points in the central half of each cell are sampled bilinearly and averaged. The
    tag's own threshold is the midpoint of the mean black-ring and mean white-ring cell
-   intensities; every black-ring cell must be below it, every white-ring cell above it,
-   and the ring contrast must clearly exceed the noise. The 5x5 code is decoded with
+   intensities; every black-ring cell must be below it and every white-ring cell above
+   it, except at most one cell (a ring corner hidden by an overhanging object or by the
+   ground the tag dips below), and the ring contrast must clearly exceed the noise. The 5x5 code is decoded with
    :meth:`Codebook.decode_many` (rotation-aware), correcting at most
    ``codebook.max_correctable`` bit errors, and only in cells whose mean lies close to the
-   threshold (a confidently read bit is never flipped), so a wrong ID needs several
-   confident misreads plus a perfect ring. Corners are then rotated so that corner 0 is
+   threshold (a confidently read bit is never flipped), and never on a ring with a wrong
+   cell, so a wrong ID needs several confident misreads plus a (nearly) perfect ring. Corners are then rotated so that corner 0 is
    the canonical top-left (``docs/conventions.md``).
 5. **De-duplication.** Detections whose centres lie within half a side of a better one
    are dropped.
@@ -54,12 +61,13 @@ Algorithm
 ``quality`` is ``clip(0.5 + 0.5 m, 0, 1)`` where ``m`` is the smallest signed margin, over
 all 81 cells, of the cell mean from the tag threshold toward its expected colour, in units
 of half the ring contrast: 1 for a crisp tag, 0.5 when some cell sits on the threshold,
-below 0.5 only when a bit was corrected.
+below 0.5 only when a bit was corrected or one ring cell is wrong.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import cv2
 import numpy as np
@@ -76,7 +84,7 @@ _SUB = np.array([-0.25, 0.0, 0.25])  # sample offsets inside a cell, cells
 _CENTRE = np.array([0.0])  # cell centres only (the cheap ring test)
 _EDGE_T = np.linspace(0.12, 0.88, 16)  # sample positions along a side (fraction)
 _PROFILE_U = np.linspace(-1.0, 1.0, 17)  # samples along each edge-normal profile
-_CONVERGED = 0.01  # corner step below which refinement stops, px
+_CONVERGED = 0.025  # corner step below which refinement stops, px (the next is ~4x less)
 _NEXT = np.array([1, 2, 3, 0])  # corner k+1 (side k joins corners k and k+1)
 _PREV = np.array([3, 0, 1, 2])  # corner k-1
 
@@ -104,7 +112,7 @@ class Detection:
     hamming: int
     quality: float
 
-    @property
+    @cached_property
     def centre(self) -> NDArray[np.float64]:
         """Intersection of the diagonals, shape (2,)."""
         return _diagonal_intersection(self.corners[None])[0]
@@ -341,7 +349,8 @@ def _refine(
         new = _intersect(normal, dist)
         cell = _side_lengths(qa).min(1) / TAG_CELLS
         good = np.isfinite(new).all((1, 2)) & (w > 0).sum(2).min(1).astype(bool)
-        step = np.where(good, np.linalg.norm(new - qa, axis=2).max(1), np.inf)
+        d = new - qa
+        step = np.where(good, np.hypot(d[..., 0], d[..., 1]).max(1), np.inf)
         good &= step < 1.5 * cell + 1.0
         ok[active] &= good
         q[active] = np.where(good[:, None, None], new, qa)
@@ -380,7 +389,8 @@ def _edge_points(
 
 def _side_lengths(quads: NDArray[np.float64]) -> NDArray[np.float64]:
     """Side lengths (N, 4) of quads (N, 4, 2); side k joins corners k and k+1."""
-    return np.linalg.norm(quads[:, _NEXT] - quads, axis=2)
+    d = quads[:, _NEXT] - quads
+    return np.hypot(d[..., 0], d[..., 1])
 
 
 def _outer_edge_points(
@@ -404,6 +414,8 @@ def _outer_edge_points(
 _SIDE_START = np.array([[0.0, 0.0], [9.0, 0.0], [9.0, 9.0], [0.0, 9.0]])
 _SIDE_DIR = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
 _SIDE_OUT = np.array([[0.0, -1.0], [1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
+# sample positions along the sides, cells, shape (4, K, 2)
+_ALONG = _SIDE_START[:, None, :] + TAG_CELLS * _EDGE_T[None, :, None] * _SIDE_DIR[:, None, :]
 
 
 def _ring_edge_points(
@@ -415,8 +427,7 @@ def _ring_edge_points(
     half = np.minimum(0.5, 3.0 / cell_px)[:, None]  # window half-width, cells
     # outward offsets (cells) of samples around the outer (0) and inner (-1) ring edges
     offs = np.stack([half * u, -1.0 + half * u], axis=1)  # (N, E=2, M)
-    t = TAG_CELLS * _EDGE_T
-    along = _SIDE_START[:, None, :] + t[None, :, None] * _SIDE_DIR[:, None, :]  # (4, K, 2)
+    along = _ALONG
     cells = (
         along[None, :, :, None, None, :]
         + offs[:, None, None, :, :, None] * _SIDE_OUT[None, :, None, None, None, :]

@@ -5,9 +5,10 @@ from gaptrack.viz.recording import (
     write_recording,
     write_session_recording,
 )
-from gaptrack.viz.view import view, viewer_command
+from gaptrack.viz.view import find_recordings, view, viewer_command
 
 __all__ = [
+    "find_recordings",
     "finite_difference_kinematics",
     "view",
     "viewer_command",

@@ -5,8 +5,9 @@ edge; docs/conventions.md): the cameras, calibrated in the calibration frame, ar
 into it with the config's ``[track]`` placement (``X_cal = R X_track + origin``). Per-frame
 data go in with :func:`rerun.send_columns`, one call per entity, on two timelines:
 ``frame`` (trial frame, a sequence) and ``time`` (seconds, a duration). Every per-frame
-entity has one row per trial frame; a frame without data is an empty row, so nothing
-stale stays on screen.
+drawing has one row per trial frame, empty where there is nothing to draw, so nothing
+stale stays on screen (the body transform and the plotted series have rows only where
+they have a value).
 
 Image overlays are in rerun's pixel coordinates, where the *corner* of the top-left pixel
 is (0, 0); gaptrack puts pixel *centres* at integers, so overlays (and the pinhole's
@@ -20,7 +21,6 @@ Entity paths are listed in docs/viewer.md.
 from __future__ import annotations
 
 import math
-import os
 import tempfile
 from collections.abc import Mapping, Sequence
 from fractions import Fraction
@@ -38,6 +38,7 @@ from gaptrack.config import PipelineConfig
 from gaptrack.errors import InputError
 from gaptrack.geometry.camera import Camera
 from gaptrack.geometry.rotations import euler_to_matrix
+from gaptrack.io.atomic import atomic_path
 
 APPLICATION_ID = "gaptrack"
 HALF_PIXEL = 0.5  # gaptrack pixel centres (integers) -> rerun pixel centres (+0.5)
@@ -166,12 +167,15 @@ def _video_bytes(path: Path, fps: float, workdir: Path) -> bytes:
                 return path.read_bytes()
             out_path = workdir / f"{path.stem}.mp4"
             with av.open(str(out_path), mode="w", format="mp4") as out:
-                encoder = out.add_stream("libx264", rate=Fraction(fps).limit_denominator(1000))
+                rate = Fraction(fps).limit_denominator(1000)
+                encoder = out.add_stream("libx264", rate=rate)
                 encoder.width, encoder.height = stream.width, stream.height
                 encoder.pix_fmt = "yuv420p"
                 encoder.options = {"crf": "18", "preset": "fast"}
-                for frame in container.decode(stream):
-                    out.mux(encoder.encode(frame.reformat(format="yuv420p")))
+                for k, frame in enumerate(container.decode(stream)):
+                    frame = frame.reformat(format="yuv420p")
+                    frame.pts, frame.time_base = k, 1 / rate  # frame k at k / fps
+                    out.mux(encoder.encode(frame))
                 out.mux(encoder.encode())
     except (av.FFmpegError, IndexError) as err:
         raise InputError(f"cannot read the video for the recording ({err})", path=path) from err
@@ -422,26 +426,16 @@ def default_eye(config: PipelineConfig, gap_length_m: float | None, height_m: fl
 def _save(path: Path, blueprint: rrb.Blueprint, name: str,
           log: Any) -> Path:
     """Run ``log(rec, workdir)`` into a stream saved atomically at ``path``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".part.rrd", dir=path.parent)
-    os.close(fd)
-    rec = rr.RecordingStream(APPLICATION_ID)
-    try:
-        rec.save(tmp, default_blueprint=blueprint)
-        rec.send_recording_name(name)
-        with tempfile.TemporaryDirectory(dir=path.parent, prefix=".rrd-work.") as work:
-            log(rec, Path(work))
-        rec.flush()
-        rec.disconnect()
-        os.replace(tmp, path)
-    except OSError as err:
-        rec.disconnect()
-        Path(tmp).unlink(missing_ok=True)
-        raise InputError(f"cannot write the recording: {err.strerror or err}", path=path) from err
-    except BaseException:
-        rec.disconnect()
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(path) as tmp:
+        rec = rr.RecordingStream(APPLICATION_ID)
+        try:
+            rec.save(tmp, default_blueprint=blueprint)
+            rec.send_recording_name(name)
+            with tempfile.TemporaryDirectory(dir=path.parent, prefix=".rrd-work.") as work:
+                log(rec, Path(work))
+            rec.flush()
+        finally:
+            rec.disconnect()
     return path
 
 
