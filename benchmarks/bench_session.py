@@ -49,14 +49,16 @@ def _specs(preset, n: int, frames: int, seed: int) -> list[tuple[str, TrialSpec]
     return out
 
 
-def run(preset, n: int, frames: int, out: Path, jobs: int) -> tuple[pd.DataFrame, dict]:
+def run(preset, n: int, frames: int, out: Path, jobs: int,
+        reconstruct_jobs: int) -> tuple[pd.DataFrame, dict]:
     t0 = time.perf_counter()
     simulate_session(preset, _specs(preset, n, frames, seed=len(preset.name)), out,
                      settings=RenderSettings(supersample=2), force=True, jobs=jobs)
     t_render = time.perf_counter() - t0
     cfg = load_config(out / "session.toml")
     t0 = time.perf_counter()
-    statuses = reconstruct_session(cfg, out / "result", force=True, jobs=jobs)
+    statuses = reconstruct_session(cfg, out / "result", force=True, jobs=reconstruct_jobs,
+                                   recording=False)
     t_reconstruct = time.perf_counter() - t0
     rows = []
     for trial, status in zip(cfg.trials, statuses, strict=True):
@@ -87,13 +89,16 @@ def main() -> None:
     parser.add_argument("--animal", type=int, default=30)
     parser.add_argument("--robot", type=int, default=10)
     parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--reconstruct-jobs", type=int, default=None,
+                        help="worker processes for detection (default: --jobs)")
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
     base = args.out or Path(tempfile.mkdtemp(prefix="gaptrack-session-"))
     tables, timings = [], {}
     for preset, n, frames in ((ANIMAL, args.animal, 140), (ROBOT, args.robot, 200)):
         if n:
-            table, t = run(preset, n, frames, base / preset.name, args.jobs)
+            table, t = run(preset, n, frames, base / preset.name, args.jobs,
+                           args.reconstruct_jobs or args.jobs)
             tables.append(table)
             timings[preset.name] = t
     table = pd.concat(tables, ignore_index=True)

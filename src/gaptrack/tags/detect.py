@@ -10,7 +10,7 @@ Algorithm
    it, whatever the illumination, so the image is binarised with a local-mean adaptive
    threshold (box filter, i.e. O(1) per pixel): a pixel is dark if it lies at least ``C``
    below the mean of its neighbourhood. ``C`` is not tuned by hand: it is
-   ``max(6, 3.5 sigma, 3 sigma_local)`` where ``sigma`` is the frame's pixel noise,
+   ``max(4.5, 3.5 sigma, 3 sigma_local)`` where ``sigma`` is the frame's pixel noise,
    estimated robustly from the median absolute difference of horizontally adjacent
    pixels, and ``sigma_local`` the robust spread (MAD) of pixel minus neighbourhood mean,
    which also holds the background texture at the neighbourhood's scale; so neither
@@ -79,7 +79,7 @@ from gaptrack.tags.codebook import TAG_CELLS, Codebook, printed_code
 __all__ = ["Detection", "detect", "to_grey"]
 
 _BLOCK = 13  # adaptive-threshold neighbourhood at the search scale, px
-_MIN_C = 6.0  # smallest adaptive-threshold offset, grey levels
+_MIN_C = 4.5  # smallest adaptive-threshold offset, grey levels
 _SUB = np.array([-0.25, 0.0, 0.25])  # sample offsets inside a cell, cells
 _CENTRE = np.array([0.0])  # cell centres only (the cheap ring test)
 _EDGE_T = np.linspace(0.12, 0.88, 16)  # sample positions along a side (fraction)
@@ -220,7 +220,7 @@ def _binarise(
     """Dark-pixel mask (0/1) of the search image and the adaptive offset used.
 
     ``c_offset`` None estimates it from the image and the pixel noise ``sigma``:
-    ``max(6, 3.5 sigma, 3 sigma_local)``.
+    ``max(4.5, 3.5 sigma, 3 sigma_local)``.
     Isolated dark pixels and pairs (fewer than two dark 8-neighbours) are cleared: they
     cannot belong to a closed ring, and they dominate the contour count on texture.
     """
