@@ -114,3 +114,22 @@ def test_points_mode_needs_sizes_without_profiles(real_data, tmp_path):
         "calibrate", "--object", str(folder / "object_points.csv"), "--points",
         str(folder / "image_points.csv"), "-o", str(tmp_path / "c.parquet")])
     assert result.exit_code == 1 and "image sizes" in result.output
+
+
+def test_calibration_from_a_short_video(grid_session, tmp_path):
+    """A video is reduced to its per-pixel median; noise averages out."""
+    import cv2
+
+    from gaptrack.io.media import VideoWriter
+
+    out, obj, truth = grid_session
+    image = cv2.imread(str(out / "dorsal1.png"), cv2.IMREAD_GRAYSCALE)
+    rng = np.random.default_rng(0)
+    video = tmp_path / "dorsal1.mp4"
+    with VideoWriter(video, 500.0, (image.shape[1], image.shape[0])) as writer:
+        for _ in range(9):
+            noisy = np.clip(image + rng.normal(0, 3, image.shape), 0, 255).astype(np.uint8)
+            writer.write(noisy)
+    (cal,) = calibrate_images(obj, {"dorsal1": video})
+    assert cal.rmse_px <= 0.15
+    assert np.linalg.norm(cal.camera.centre - truth["dorsal1"].centre) < 1e-3

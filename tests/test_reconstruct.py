@@ -98,3 +98,29 @@ def test_pose_survives_a_change_of_world_frame(yaw, pitch, roll, shift):
     pose = estimate_tag_pose(moved, obs, SIZE)
     np.testing.assert_allclose(pose.R, M @ R, atol=1e-7)
     np.testing.assert_allclose(pose.p, M @ p + d, atol=1e-8)
+
+
+def test_body_pose_fuses_several_tags():
+    """The tailed robot's two tags: one body pose from both, and from either alone."""
+    from gaptrack.config import load_config
+    from gaptrack.reconstruct import Sighting, estimate_pose
+    from gaptrack.synth.presets import ROBOT
+
+    cams = {c.name: c for c in ROBOT.cameras()}
+    body = load_config("pipelines/tailed-robot.toml").body
+    assert len(body.tags) == 2
+    np.testing.assert_allclose(body.head, [0.125, 0.0, 0.0])  # anterior-most shell point
+    R = euler_to_matrix(0.1, -0.2, 0.05)
+    p = np.array([0.05, 0.01, 0.03])
+    rng = np.random.default_rng(4)
+
+    def sightings(tags):
+        return [Sighting(n, t.corners(), c.project(p + t.corners() @ R.T)
+                         + rng.normal(0, 0.1, (4, 2)))
+                for t in tags for n, c in cams.items() if n != "lateral"]
+
+    both = estimate_pose(cams, sightings(body.tags))
+    front = estimate_pose(cams, sightings(body.tags[1:]))
+    assert np.linalg.norm(both.p - p) < 1e-3 and np.linalg.norm(front.p - p) < 1e-3
+    # two tags constrain the body better than one
+    assert np.all(both.sd_angles_rad <= front.sd_angles_rad)

@@ -172,3 +172,16 @@ def test_bad_inputs():
             max_gap("animal", 1.0, 0.0, jobs=jobs)
     with pytest.raises(ConfigError):
         max_gap("animal", 1.0, 0.0, t_max=0.0)
+
+
+def test_head_path_runs_from_the_edge_to_the_surface():
+    from gaptrack.template.model import head_path
+
+    b, z_hip = PRESETS["animal"].length_m, PRESETS["animal"].hip_height_m
+    path = head_path("animal", 0.65, np.radians(20), 0.0)
+    assert path[0, 0] == 0.0
+    assert path[0, 1] == pytest.approx(z_hip + b * np.sin(np.radians(20)))
+    assert 0 < path[-1, 1] < 0.002  # the last step above the surface
+    assert path[-1, 0] == pytest.approx(float(max_gap("animal", 0.65, np.radians(20))),
+                                        abs=0.65e-3)
+    assert np.all(np.diff(path[:, 0]) > 0)

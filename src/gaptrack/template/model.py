@@ -403,3 +403,18 @@ def _body(body: TemplateBody | str) -> TemplateBody:
         raise ConfigError(
             f"unknown template body {body!r}", hint=f"choose one of {', '.join(PRESETS)}"
         ) from None
+
+
+def head_path(body: TemplateBody | str, v0: float, beta0: float, omega0: float = 0.0,
+              theta0: float = 0.0, *, fall: str = "paper") -> NDArray[np.float64]:
+    """The template's head path from the near edge until it reaches surface level.
+
+    Returns
+    -------
+    ndarray, shape (N, 2)
+        Head forward position ``x`` (m past the near edge) and height ``z`` (m), 1 ms apart.
+    """
+    res = simulate(body, v0, beta0, omega0, theta0, fall=fall)
+    keep = np.isfinite(res.head_z[0])
+    return np.column_stack([res.head_x[0, keep], res.head_z[0, keep]])
+

@@ -439,6 +439,20 @@ def _save(path: Path, blueprint: rrb.Blueprint, name: str,
     return path
 
 
+def _template_path(result: TrialTables, config: PipelineConfig) -> NDArray | None:
+    """The template's head path for the trial's measured initial conditions, if any."""
+    trial = getattr(result, "trial", None)
+    if trial is None or trial.empty or trial.status.iloc[0] != "ok":
+        return None
+    row = trial.iloc[0]
+    values = [row.v0_m_s, row.beta0_deg, row.omega0_deg_s, row.theta0_deg]
+    if not np.all(np.isfinite(values)) or row.v0_m_s <= 0:
+        return None
+    from gaptrack.template.model import head_path
+
+    return head_path(config.body.template, row.v0_m_s, *np.radians(values[1:]))
+
+
 def write_recording(path: str | Path, *, cameras: Sequence[Camera], config: PipelineConfig,
                     videos: Mapping[str, str | Path], result: TrialTables, trial_name: str,
                     gap_length_m: float | None = None,
@@ -463,7 +477,9 @@ def write_recording(path: str | Path, *, cameras: Sequence[Camera], config: Pipe
     trial_info : outcome and initial conditions, shown as a table; default the first row
         of ``result.trial`` if it has one.
     template_head_path : (N, 2) template-predicted head path, columns x and z (m, track
-        frame), drawn at the measured head's median y.
+        frame), drawn at the measured head's median y; default: the template's path
+        (:func:`gaptrack.template.model.head_path`) for the initial conditions of an
+        accepted ``result.trial``.
 
     Returns
     -------
@@ -477,6 +493,8 @@ def write_recording(path: str | Path, *, cameras: Sequence[Camera], config: Pipe
     unknown = sorted(set(videos) - {c.name for c in cameras})
     if unknown:
         raise InputError(f"no calibrated camera for video(s) of {', '.join(unknown)}")
+    if template_head_path is None:
+        template_head_path = _template_path(result, config)
     if template_head_path is not None:
         template_head_path = np.asarray(template_head_path, dtype=float)
         if template_head_path.ndim != 2 or template_head_path.shape[1] != 2:
