@@ -34,22 +34,8 @@ from numpy.typing import NDArray
 
 from gaptrack.errors import ConfigError, InputError
 from gaptrack.geometry.rotations import euler_to_matrix
-from gaptrack.tags.codebook import TAG_CORNERS
+from gaptrack.tags.placement import TagPlacement
 from gaptrack.template.model import TemplateBody
-
-
-@dataclass(frozen=True)
-class BodyTag:
-    """A tag fixed on the body: ``X_body = R @ X_tag + p``."""
-
-    tag_id: int
-    size_m: float
-    R: NDArray[np.float64]
-    p: NDArray[np.float64]
-
-    def corners(self) -> NDArray[np.float64]:
-        """The tag's outer corners in the body frame, shape (4, 3)."""
-        return self.p + (self.size_m * TAG_CORNERS) @ self.R.T
 
 
 @dataclass(frozen=True)
@@ -57,7 +43,7 @@ class RigidBody:
     """A body: its tags, head point, optional shape cloud and template parameters."""
 
     name: str
-    tags: tuple[BodyTag, ...]
+    tags: tuple[TagPlacement, ...]
     head: NDArray[np.float64]
     template: TemplateBody
     shape: NDArray[np.float64] | None = None
@@ -66,7 +52,7 @@ class RigidBody:
     def tag_ids(self) -> list[int]:
         return [t.tag_id for t in self.tags]
 
-    def tag(self, tag_id: int) -> BodyTag:
+    def tag(self, tag_id: int) -> TagPlacement:
         for t in self.tags:
             if t.tag_id == tag_id:
                 return t
@@ -123,7 +109,7 @@ def load_body(table: Mapping, *, path: str | Path | None = None,
         if not isinstance(spec.get("id"), int) or isinstance(spec.get("id"), bool):
             raise ConfigError(f"missing or non-integer key {w}id", path=path)
         angles = np.radians(_vector(spec, "rotation_deg", w, path, (0.0, 0.0, 0.0)))
-        tags.append(BodyTag(int(spec["id"]), _number(spec, "size_m", w, path),
+        tags.append(TagPlacement(int(spec["id"]), _number(spec, "size_m", w, path),
                             euler_to_matrix(*angles), _vector(spec, "position_m", w, path)))
     if len({t.tag_id for t in tags}) != len(tags):
         raise ConfigError("a tag ID appears twice on the body", path=path)

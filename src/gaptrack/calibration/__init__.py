@@ -8,12 +8,11 @@ from gaptrack.calibration.calibrate import (
     write_calibration,
 )
 from gaptrack.calibration.dlt import fit_dlt, refine, triangulate_dlt
-from gaptrack.calibration.objects import CalibrationObject, TagPlacement, load_object
+from gaptrack.calibration.objects import CalibrationObject, load_object
 
 __all__ = [
     "CalibrationObject",
     "CameraCalibration",
-    "TagPlacement",
     "calibrate_images",
     "calibrate_points",
     "fit_dlt",

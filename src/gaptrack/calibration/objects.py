@@ -19,7 +19,7 @@ import pandas as pd
 from numpy.typing import NDArray
 
 from gaptrack.errors import ConfigError, InputError
-from gaptrack.tags.codebook import TAG_CORNERS
+from gaptrack.tags.placement import TagPlacement
 
 
 def _object_dir() -> Path:
@@ -33,20 +33,6 @@ def _object_dir() -> Path:
 
 OBJECT_DIR = _object_dir()
 
-
-
-@dataclass(frozen=True)
-class TagPlacement:
-    """A tag fixed on the object: ID, side (m) and pose (tag to object frame)."""
-
-    tag_id: int
-    size_m: float
-    R: NDArray[np.float64]
-    centre: NDArray[np.float64]
-
-    def corners(self) -> NDArray[np.float64]:
-        """Outer-corner positions in the object frame, shape (4, 3), docs/conventions.md order."""
-        return self.centre + (self.size_m * TAG_CORNERS) @ self.R.T
 
 
 @dataclass(frozen=True)

@@ -137,6 +137,18 @@ hamming int64 bits | bit errors corrected when decoding
 quality float64 - | detection quality score in [0, 1]
 """))
 
+_BODY_POSE_COLS = """
+com_x_m float64 m | centre of mass x (track frame)
+com_y_m float64 m | centre of mass y
+com_z_m float64 m | centre of mass z
+head_x_m float64 m | head (anterior end) x
+head_y_m float64 m | head y
+head_z_m float64 m | head z
+yaw_deg float64 deg | body yaw alpha
+pitch_deg float64 deg | body pitch beta (nose up positive)
+roll_deg float64 deg | body roll gamma
+"""
+
 _SD_COLS = """
 sd_x_mm float64 mm | standard deviation of x (covariance of the pose fit)
 sd_y_mm float64 mm | standard deviation of y
@@ -164,16 +176,7 @@ reproj_rms_px float64 px | RMS reprojection error of the corners
 BODY = TableSchema("body", "trial frame of the body (NaN where no tag was seen)", _cols("""
 frame int64 - | trial frame
 time_s float64 s | frame / fps
-com_x_m float64 m | centre of mass x (track frame)
-com_y_m float64 m | centre of mass y
-com_z_m float64 m | centre of mass z
-head_x_m float64 m | head (anterior end) x
-head_y_m float64 m | head y
-head_z_m float64 m | head z
-yaw_deg float64 deg | body yaw alpha
-pitch_deg float64 deg | body pitch beta (nose up positive)
-roll_deg float64 deg | body roll gamma
-n_tags int64 - | body tags seen in this frame
+""" + _BODY_POSE_COLS + """n_tags int64 - | body tags seen in this frame
 n_cameras int64 - | cameras that saw at least one body tag
 reproj_rms_px float64 px | RMS reprojection error of all body-tag corners
 """ + _SD_COLS.replace("of x (", "of the CoM x (")))
@@ -248,16 +251,7 @@ max_reach_m float64 m | how far past the near edge the head got above the surfac
 TRUTH_BODY = TableSchema("truth_body", "frame of the simulated body (track frame)", _cols("""
 frame int64 - | frame index
 time_s float64 s | time of the frame (mid-exposure)
-com_x_m float64 m | centre of mass x
-com_y_m float64 m | centre of mass y
-com_z_m float64 m | centre of mass z
-head_x_m float64 m | head (anterior end) x
-head_y_m float64 m | head y
-head_z_m float64 m | head z
-yaw_deg float64 deg | body yaw alpha
-pitch_deg float64 deg | body pitch beta (nose up positive)
-roll_deg float64 deg | body roll gamma
-qw float64 - | body-to-world rotation quaternion (scalar first)
+""" + _BODY_POSE_COLS + """qw float64 - | body-to-world rotation quaternion (scalar first)
 qx float64 - | quaternion x
 qy float64 - | quaternion y
 qz float64 - | quaternion z

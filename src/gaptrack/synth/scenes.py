@@ -12,10 +12,11 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from gaptrack.calibration.objects import CalibrationObject, TagPlacement
+from gaptrack.calibration.objects import CalibrationObject
 from gaptrack.geometry.rotations import euler_to_matrix
 from gaptrack.synth.presets import BodySpec, StudioPreset
 from gaptrack.synth.render import Quad, box_quads, tag_quad
+from gaptrack.tags.placement import TagPlacement
 
 LIGHT = (0.3, 0.2, 1.0)
 """Direction toward the (dorsal) lamps, track frame."""

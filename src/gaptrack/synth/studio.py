@@ -24,7 +24,7 @@ import numpy as np
 import pandas as pd
 from numpy.typing import NDArray
 
-from gaptrack.calibration.objects import OBJECT_DIR, CalibrationObject, TagPlacement, load_object
+from gaptrack.calibration.objects import OBJECT_DIR, CalibrationObject, load_object
 from gaptrack.errors import OutputExistsError
 from gaptrack.geometry.camera import Camera
 from gaptrack.geometry.rotations import matrix_to_euler
@@ -337,5 +337,5 @@ def _session_toml(preset: StudioPreset, trials, cameras, placement: Placement) -
     return "\n".join(lines)
 
 
-__all__ = ["RenderSettings", "TagPlacement", "render_calibration", "render_trial",
+__all__ = ["RenderSettings", "render_calibration", "render_trial",
            "simulate_session"]
