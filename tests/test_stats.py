@@ -64,6 +64,16 @@ def test_logistic_regression_recovers_the_signs():
     assert any(t.startswith("individual_") for t in terms.index)
 
 
+def test_probability_figure_plots_the_table():
+    from gaptrack.stats.figures import probability_plot
+
+    table = traversal_by_gap(_trials(), B)
+    observed, template = probability_plot(table).axes[0].lines[:2]
+    np.testing.assert_allclose(observed.get_ydata(), table.p_traversed)
+    np.testing.assert_allclose(template.get_ydata(), table.p_template)
+    np.testing.assert_allclose(observed.get_xdata(), table.gap_length_bl)
+
+
 def test_separation_is_reported_not_hidden():
     trials = _trials(60)
     trials["traversed"] = trials.gap_length_m < 0.02

@@ -28,6 +28,11 @@ def _save(fig, stem: Path) -> list[Path]:
 
 def probability_figure(by_gap: pd.DataFrame, stem: Path) -> list[Path]:
     """Traversal probability vs gap length: observed (Wilson 95 %) and template-predicted."""
+    return _save(probability_plot(by_gap), stem)
+
+
+def probability_plot(by_gap: pd.DataFrame):
+    """The figure of :func:`probability_figure` (lines 0 and 1: observed, template)."""
     fig = _figure()
     ax = fig.add_subplot()
     x = by_gap.gap_length_bl.to_numpy()
@@ -39,7 +44,7 @@ def probability_figure(by_gap: pd.DataFrame, stem: Path) -> list[Path]:
     ax.set(xlabel="gap length (body lengths)", ylabel="traversal probability",
            ylim=(-0.05, 1.05))
     ax.legend(frameon=False)
-    return _save(fig, stem)
+    return fig
 
 
 def reach_figure(trials: pd.DataFrame, body_length_m: float, stem: Path) -> list[Path]:

@@ -441,7 +441,11 @@ def _ring_edge_points(
     e_in = (fall * mid[..., 1, :]).sum(-1) / np.maximum(fall.sum(-1), 1e-6)
     shift = 0.5 * (e_out + e_in) + 0.5  # outer edge offset from the current side, cells
     edge = along[None] + shift[..., None] * _SIDE_OUT[None, :, None, :]  # (N, 4, K, 2)
-    return _apply(hom, edge), np.minimum(rise.max(-1), fall.max(-1))
+    # where something covers the ring's outer edge (the ground a tag dips below), the
+    # ring looks narrower or wider than along the rest of the side: drop those points
+    dev = np.abs((e_out - e_in) - _median16(e_out - e_in))
+    odd = dev > np.maximum(3.0 * 1.4826 * _median16(dev), 0.15)
+    return _apply(hom, edge), np.where(odd, 0.0, np.minimum(rise.max(-1), fall.max(-1)))
 
 
 def _apply(hom: NDArray[np.float64], pts: NDArray[np.float64]) -> NDArray[np.float64]:
