@@ -68,7 +68,9 @@ def test_probability_figure_plots_the_table():
     from gaptrack.stats.figures import probability_plot
 
     table = traversal_by_gap(_trials(), B)
-    observed, template = probability_plot(table).axes[0].lines[:2]
+    ax = probability_plot(table).axes[0]
+    observed = ax.containers[0].lines[0]  # the error-bar container's data line
+    (template,) = [line for line in ax.lines if line.get_label() == "template"]
     np.testing.assert_allclose(observed.get_ydata(), table.p_traversed)
     np.testing.assert_allclose(template.get_ydata(), table.p_template)
     np.testing.assert_allclose(observed.get_xdata(), table.gap_length_bl)

@@ -32,7 +32,7 @@ def probability_figure(by_gap: pd.DataFrame, stem: Path) -> list[Path]:
 
 
 def probability_plot(by_gap: pd.DataFrame):
-    """The figure of :func:`probability_figure` (lines 0 and 1: observed, template)."""
+    """The figure of :func:`probability_figure` (observed: an error-bar container)."""
     fig = _figure()
     ax = fig.add_subplot()
     x = by_gap.gap_length_bl.to_numpy()

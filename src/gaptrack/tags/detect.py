@@ -444,7 +444,7 @@ def _ring_edge_points(
     # where something covers the ring's outer edge (the ground a tag dips below), the
     # ring looks narrower or wider than along the rest of the side: drop those points
     dev = np.abs((e_out - e_in) - _median16(e_out - e_in))
-    odd = dev > np.maximum(3.0 * 1.4826 * _median16(dev), 0.15)
+    odd = dev > np.maximum(3.0 * 1.4826 * _median16(dev), 0.05)
     return _apply(hom, edge), np.where(odd, 0.0, np.minimum(rise.max(-1), fall.max(-1)))
 
 
