@@ -31,8 +31,10 @@ N_FRAMES = 10
 def session(tmp_path_factory):
     out = tmp_path_factory.mktemp("studio") / "animal"
     spec = TrialSpec(0.04, 0.6, np.radians(12), n_frames=N_FRAMES, encounter_fraction=0.5)
+    cliff = TrialSpec(np.inf, 0.6, 0.0, n_frames=N_FRAMES, encounter_fraction=0.5)
     settings = RenderSettings(supersample=2, max_shutter_samples=2)
-    simulate_session(ANIMAL, [("t1", spec)], out, settings=settings)
+    simulate_session(ANIMAL, [("t1", spec), ("cliff", cliff)], out, settings=settings,
+                     jobs=2)
     return out
 
 
@@ -40,6 +42,8 @@ def test_session_layout_and_config(session):
     config = tomllib.loads((session / "session.toml").read_text())
     assert config["session"]["cameras"] == ["dorsal1", "dorsal2", "lateral"]
     assert config["trial"][0]["folder"] == "trials/t1"
+    assert config["trial"][1]["gap_length_m"] == float("inf")
+    assert probe(session / "trials" / "cliff" / "lateral.mp4").n_frames == N_FRAMES
     assert load_object(session / config["calibration"]["object"]).name == "lego-grid-animal"
     for cam in config["session"]["cameras"]:
         info = probe(session / "trials" / "t1" / f"{cam}.mp4")

@@ -66,8 +66,9 @@ def track_quads(preset: StudioPreset, gap_length_m: float, *, seed: int = 0) -> 
     quads: list[Quad] = []
     x_near = -preset.near_length_m
     blocks = [(x_near, 0.0, near_albedo)]
-    far_end = max(preset.track_length_m + x_near, gap_length_m + 0.1 * preset.track_length_m)
+    far_end = preset.track_length_m + x_near  # where the track (or the cliff floor) ends
     if np.isfinite(gap_length_m):
+        far_end = max(far_end, gap_length_m + 0.1 * preset.track_length_m)
         blocks.append((gap_length_m, gap_length_m + far_end, far_albedo))
     for x0, x1, albedo in blocks:
         sides = box_quads([(x0 + x1) / 2, 0.0, -depth / 2], [x1 - x0, 2 * half_w, depth],

@@ -36,11 +36,11 @@ Algorithm
    here, as the outer-edge search would find the margin's outer edge). Blur erodes each
    edge's derivative lobe on the ring side and pushes the two edge estimates apart by
    the same amount, so their midpoint, the ring centre line, is unbiased; the outer
-   edge is put half a cell outside it. A weighted total-least-squares line with outlier rejection is
-   fitted per side (refitted without the outliers, if any) and neighbouring lines are
-   intersected. Such passes repeat, each quad on its own, until no corner moves by more
-   than 0.025 px (two to four ring passes; each step is about a quarter of the previous
-   one, so the remaining change is below 0.01 px), and quads
+   edge is put half a cell outside it. A weighted total-least-squares line with
+   outlier rejection is fitted per side (refitted without the outliers, if any) and
+   neighbouring lines are intersected. Such passes repeat, each quad on its own, until
+   no corner moves by more than 0.025 px (two to four ring passes; each step is about a
+   quarter of the previous one, so the remaining change is below 0.01 px), and quads
    that do not converge (locked onto other structure) are dropped. Using whole
    edges rather than the corner neighbourhood keeps corners accurate under blur, where
    ``cv2.cornerSubPix`` is pulled toward the tag.
@@ -49,12 +49,13 @@ Algorithm
    tag's own threshold is the midpoint of the mean black-ring and mean white-ring cell
    intensities; every black-ring cell must be below it and every white-ring cell above
    it, except at most one cell (a ring corner hidden by an overhanging object or by the
-   ground the tag dips below), and the ring contrast must clearly exceed the noise. The 5x5 code is decoded with
-   :meth:`Codebook.decode_many` (rotation-aware), correcting at most
-   ``codebook.max_correctable`` bit errors, and only in cells whose mean lies close to the
-   threshold (a confidently read bit is never flipped), and never on a ring with a wrong
-   cell, so a wrong ID needs several confident misreads plus a (nearly) perfect ring. Corners are then rotated so that corner 0 is
-   the canonical top-left (``docs/conventions.md``).
+   ground the tag dips below), and the ring contrast must clearly exceed the noise.
+   The 5x5 code is decoded with :meth:`Codebook.decode_many` (rotation-aware), correcting
+   at most ``codebook.max_correctable`` bit errors, and only in cells whose mean lies
+   close to the threshold (a confidently read bit is never flipped), and never on a ring
+   with a wrong cell, so a wrong ID needs several confident misreads plus a (nearly) perfect ring.
+   Corners are then rotated so that corner 0 is the canonical top-left
+   (``docs/conventions.md``).
 5. **De-duplication.** Detections whose centres lie within half a side of a better one
    are dropped.
 
@@ -441,11 +442,7 @@ def _ring_edge_points(
     e_in = (fall * mid[..., 1, :]).sum(-1) / np.maximum(fall.sum(-1), 1e-6)
     shift = 0.5 * (e_out + e_in) + 0.5  # outer edge offset from the current side, cells
     edge = along[None] + shift[..., None] * _SIDE_OUT[None, :, None, :]  # (N, 4, K, 2)
-    # where something covers the ring's outer edge (the ground a tag dips below), the
-    # ring looks narrower or wider than along the rest of the side: drop those points
-    dev = np.abs((e_out - e_in) - _median16(e_out - e_in))
-    odd = dev > np.maximum(3.0 * 1.4826 * _median16(dev), 0.05)
-    return _apply(hom, edge), np.where(odd, 0.0, np.minimum(rise.max(-1), fall.max(-1)))
+    return _apply(hom, edge), np.minimum(rise.max(-1), fall.max(-1))
 
 
 def _apply(hom: NDArray[np.float64], pts: NDArray[np.float64]) -> NDArray[np.float64]:
