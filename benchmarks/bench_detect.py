@@ -7,7 +7,9 @@ Run from the repository root::
 
 Prints a Markdown report (paste it into docs/benchmarks.md). Speed is measured side by
 side in one run, detector calls interleaved frame by frame on the same frames, and
-reported as medians and ratios, because the machines are shared and noisy.
+reported as medians and ratios, because the machines are shared and noisy. Tracking mode
+runs on 25-frame sequences made from each frame by a slow drift. AprilTag 3 is timed in
+a process of its own (pupil-apriltags corrupts its process's heap).
 """
 
 from __future__ import annotations
@@ -26,8 +28,10 @@ from gaptrack.io.media import VideoWriter, iter_frames
 from gaptrack.synth.benchset import bench_images, tag_free_images
 from gaptrack.tags.codebook import Codebook
 from gaptrack.tags.detect import detect
+from gaptrack.tags.track import track
 
 BINS = [(10, 14), (14, 20), (20, 30), (30, 60), (60, 1000)]
+TRACKING = "gaptrack BEEtag (tracking mode, 25-frame drift)"
 
 
 def _match(found, image):
@@ -92,29 +96,66 @@ def speed(width: int, height: int, n: int) -> dict[str, float]:
         "gaptrack BEEtag (full frame)": ("beetag", lambda im: detect(im)),
         "OpenCV ArUco DICT_5X5_1000": ("aruco-5x5", lambda im: aruco.detectMarkers(im)),
     }
-    try:
-        from pupil_apriltags import Detector
-
-        april = Detector(families="tag36h11", nthreads=1)
-        detectors["AprilTag 3 tag36h11 (pupil-apriltags)"] = ("apriltag-36h11", april.detect)
-    except ImportError:
-        pass
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "frames.mp4"
         with VideoWriter(path, 500.0, (width, height)) as writer:
             for f in frames["beetag"]:
                 writer.write(f)
-        times = {name: [] for name in detectors} | {"H.264 decode only": []}
+        times = {name: [] for name in detectors} | {TRACKING: [], "H.264 decode only": []}
+        sequences = [_drifting(f) for f in frames["beetag"]]
         for _ in range(3):  # repeat passes, interleaving detectors frame by frame
             for i in range(n):
                 for name, (family, run) in detectors.items():
                     t0 = time.perf_counter()
                     run(frames[family][i])
                     times[name].append(time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                for _ in track(sequences[i]):
+                    pass
+                times[TRACKING].append((time.perf_counter() - t0) / len(sequences[i]))
             t0 = time.perf_counter()
             count = sum(1 for _ in iter_frames(path))
             times["H.264 decode only"].extend([(time.perf_counter() - t0) / count] * count)
-    return {name: 1000 * float(np.median(t)) for name, t in times.items()}
+    out = {name: 1000 * float(np.median(t)) for name, t in times.items()}
+    april = _apriltag_ms(frames["apriltag-36h11"])
+    if april is not None:
+        out["AprilTag 3 tag36h11 (pupil-apriltags, own process)"] = april
+    return out
+
+
+def _drifting(frame: np.ndarray, n: int = 25) -> list[np.ndarray]:
+    """``n`` frames of a slow drift (0.7, 0.4) px per frame: a video for tracking mode."""
+    h, w = frame.shape
+    return [cv2.warpAffine(frame, np.float32([[1, 0, 0.7 * k], [0, 1, 0.4 * k]]), (w, h),
+                           flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+            for k in range(n)]
+
+
+def _apriltag_times(frames: list[np.ndarray]) -> list[float]:
+    from pupil_apriltags import Detector
+
+    april = Detector(families="tag36h11", nthreads=1)
+    times = []
+    for _ in range(3):
+        for frame in frames:
+            t0 = time.perf_counter()
+            april.detect(frame)
+            times.append(time.perf_counter() - t0)
+    return times
+
+
+def _apriltag_ms(frames: list[np.ndarray]) -> float | None:
+    """Median ms per frame of AprilTag 3, timed in a separate process: pupil-apriltags
+    corrupts the heap of the process it runs in (seen here as a malloc abort at exit)."""
+    try:
+        import pupil_apriltags  # noqa: F401
+    except ImportError:
+        return None
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as pool:
+        return 1000 * float(np.median(pool.submit(_apriltag_times, frames).result()))
 
 
 def speed_table(results: dict[tuple[int, int], dict[str, float]]) -> str:
@@ -143,7 +184,7 @@ def main() -> None:
     fp, n = false_positives(n_free)
     print(f"\n### False positives\n\n{fp} detections in {n} tag-free frames (1280x1024, "
           "clutter, texture, noise sigma 3, uneven light).\n")
-    print("### Speed (single thread; 4 tags of 40-100 px per frame)\n")
+    print("### Speed (single thread; 4 tags of 40-100 px per frame; medians)\n")
     print(speed_table({(w, h): speed(w, h, n_speed) for w, h in ((1280, 1024), (1920, 1080))}))
 
 

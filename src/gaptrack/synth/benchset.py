@@ -79,8 +79,9 @@ def _tag_pose(rng: np.random.Generator, camera: Camera, side_px: float, max_tilt
     """Random pose of a tag above the ground, facing the camera within ``max_tilt``.
 
     Returns (R, centre, side_m, tilt_deg); the side is chosen so that the tag, seen
-    face-on at its distance, would measure ``side_px``. The tag's image (with its white
-    margin) keeps clear of the discs in ``taken`` (centre px, radius px), which grows.
+    face-on at its distance, would measure ``side_px``. The tag (with its white margin)
+    stays above the ground and its image clear of the discs in ``taken`` (centre px,
+    radius px), which grows.
     """
     for _ in range(200):
         uv = rng.uniform([0.08 * camera.width, 0.08 * camera.height],
@@ -102,6 +103,10 @@ def _tag_pose(rng: np.random.Generator, camera: Camera, side_px: float, max_tilt
         x /= np.linalg.norm(x)
         R = np.stack([x, np.cross(normal, x), normal], axis=1) @ rotation_about(
             "z", rng.uniform(0, 2 * np.pi))
+        # keep the whole printed square (with its white margin) above the ground plane
+        margin = side_m * 11 / 9 * TAG_CORNERS @ R.T
+        if (centre + margin)[:, 2].min() < 0.001:
+            continue
         corners = camera.project(centre + side_m * TAG_CORNERS @ R.T)
         radius = 0.8 * side_px * 11 / 9
         clear = all(np.linalg.norm(uv - c) > radius + r for c, r in taken)
