@@ -261,3 +261,32 @@ def test_real_keyed_sheet_0_99():
     assert all(d.hamming == 0 and d.quality > 0.9 for d in found)
     # printed upright: the front (arrow) points to +u on the sheet
     assert all(d.front_direction[0] > 0.99 for d in found)
+
+
+def test_reads_one_unsure_bit_from_another_tag_are_rejected():
+    """master ignores rotations: some codes are one bit from a rotation of another ID, so
+    a read whose unsure cells could be that bit is refused rather than guessed."""
+    from gaptrack.tags.codebook import Codebook, code_list, printed_code, to_int
+    from gaptrack.tags.detect import _ambiguous
+
+    book = Codebook.named("master")
+    weights = 1 << np.arange(24, -1, -1)
+    pair = None
+    for tag_id, code in zip(code_list("master"), to_int(printed_code(code_list("master"))),
+                            strict=True):
+        for cell in range(25):
+            hit = book.exact(int(code) ^ int(weights[cell]))
+            if hit is not None and hit[0] != tag_id:
+                pair = (int(tag_id), cell)
+                break
+        if pair:
+            break
+    tag_id, cell = pair
+    bits = printed_code(tag_id).astype(bool)
+    decoded = book.decode(bits.astype(np.uint8))
+    assert decoded.tag_id == tag_id
+    confident = np.where(bits, 1.0, -1.0)
+    assert not _ambiguous(book, bits, confident, decoded)
+    unsure = confident.copy()
+    unsure.flat[cell] *= 0.2  # that cell read close to the threshold
+    assert _ambiguous(book, bits, unsure, decoded)

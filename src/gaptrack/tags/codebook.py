@@ -284,6 +284,11 @@ class Codebook:
                 out.append(Decoded(int(self.ids[index]), rotation, found[1]))
         return out
 
+    def exact(self, code: int) -> tuple[int, int] | None:
+        """``(tag_id, rotation)`` of a 25-bit read code that is exactly a codeword, else None."""
+        hit = self._lookup().get(int(code))
+        return None if hit is None else (int(self.ids[hit[0]]), hit[1])
+
     def _lookup(self) -> dict[int, tuple[int, int]]:
         if self._table is None:
             self._table = {int(c): (i, k) for (i, k), c in np.ndenumerate(self._rotated)}

@@ -53,7 +53,11 @@ Algorithm
    The 5x5 code is decoded with :meth:`Codebook.decode_many` (rotation-aware), correcting
    at most ``codebook.max_correctable`` bit errors, and only in cells whose mean lies
    close to the threshold (a confidently read bit is never flipped), and never on a ring
-   with a wrong cell, so a wrong ID needs several confident misreads plus a (nearly) perfect ring.
+   with a wrong cell, so a wrong ID needs several confident misreads plus a (nearly) perfect
+  ring. A read is also refused when flipping up to three of its unsure cells (within half a
+  contrast of the threshold; more than six unsure cells refuse it outright) gives an exact
+  codeword of another ID or orientation: the master list ignores rotations, so one misread
+  bit can otherwise turn a small, tilted tag into another valid one.
    Corners are then rotated so that corner 0 is the canonical top-left
    (``docs/conventions.md``).
 5. **De-duplication.** Detections whose centres lie within half a side of a better one
@@ -69,6 +73,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from itertools import combinations
 
 import cv2
 import numpy as np
@@ -644,6 +649,34 @@ def _verify(
     return _decode(grey, quads, codebook, max_errors, sigma)
 
 
+_UNSURE = 0.5
+"""Cells whose mean lies within this many half-contrasts of the threshold are unsure."""
+_MAX_UNSURE = 6
+
+
+def _ambiguous(codebook: Codebook, bits: NDArray[np.bool_], margin: NDArray[np.float64],
+               decoded) -> bool:
+    """Whether the read is not safe: too many unsure cells, or flipping up to three of them
+    gives an exact codeword of another ID or rotation (with the master list, whose codes
+    ignore rotations, one misread bit can otherwise turn a tag into another valid one)."""
+    unsure = np.flatnonzero(np.abs(margin.ravel()) < _UNSURE)
+    if unsure.size == 0:
+        return False
+    if unsure.size > _MAX_UNSURE:
+        return True
+    weights = 1 << np.arange(24, -1, -1)
+    code = int((bits.ravel().astype(np.int64) * weights).sum())
+    for r in range(1, min(3, unsure.size) + 1):
+        for combo in combinations(unsure.tolist(), r):
+            flipped = code
+            for cell in combo:
+                flipped ^= int(weights[cell])
+            hit = codebook.exact(flipped)
+            if hit is not None and hit != (decoded.tag_id, decoded.rotation):
+                return True
+    return False
+
+
 def _decode(
     grey: NDArray[np.uint8],
     quads: NDArray[np.float64],
@@ -676,6 +709,8 @@ def _decode(
         signed = np.where(expected == 1, cm, -cm)
         if dec.hamming and (signed.min() < -0.5 or ring_wrong[k]):
             continue  # never flip a confidently read bit, nor any bit of a defective ring
+        if _ambiguous(codebook, cm > 0, cm, dec):
+            continue  # flipping uncertain bits would read as another tag or orientation
         worst = min(float(signed.min()), float(-m[_RING_BLACK].max()), float(m[_RING_WHITE].min()))
         corners = np.roll(quads[k], dec.rotation, axis=0)
         det = Detection(dec.tag_id, corners, dec.hamming, float(np.clip(0.5 + 0.5 * worst, 0, 1)))
