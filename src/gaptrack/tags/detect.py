@@ -54,10 +54,10 @@ Algorithm
    at most ``codebook.max_correctable`` bit errors, and only in cells whose mean lies
    close to the threshold (a confidently read bit is never flipped), and never on a ring
    with a wrong cell, so a wrong ID needs several confident misreads plus a (nearly) perfect
-  ring. A read is also refused when flipping up to three of its unsure cells (within half a
-  contrast of the threshold; more than six unsure cells refuse it outright) gives an exact
-  codeword of another ID or orientation: the master list ignores rotations, so one misread
-  bit can otherwise turn a small, tilted tag into another valid one.
+   ring. A read is also refused when flipping up to three of its unsure cells (within half a
+   contrast of the threshold; more than six unsure cells refuse it outright) gives an exact
+   codeword of another ID or orientation: the master list ignores rotations, so one misread
+   bit can otherwise turn a small, tilted tag into another valid one.
    Corners are then rotated so that corner 0 is the canonical top-left
    (``docs/conventions.md``).
 5. **De-duplication.** Detections whose centres lie within half a side of a better one
