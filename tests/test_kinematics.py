@@ -114,3 +114,21 @@ def test_rejections():
                                                       "left the cameras' view or lost the tag")
     slow = _classify(ANIMAL, body, 0.04, options=ClassifyOptions(min_speed_m_s=1.0))
     assert slow.reason == "stopped before the gap"
+
+
+def test_grip_failure_is_a_bridged_head_and_a_fall():
+    """Head reaches the far edge, then the body slides down into the gap."""
+    spec = TrialSpec(0.8 * ANIMAL.body.length_m * 0.8, 0.6, np.radians(10), n_frames=250)
+    motion, body = _truth(ANIMAL, spec)
+    assert motion.head_bridged
+    reach = int(np.argmax(body.head_x_m.to_numpy() >= spec.gap_length_m))
+    slip = body.copy()
+    later = slip.index >= reach + 5
+    drop = np.linspace(0.0, ANIMAL.gap_depth_m + 0.01, later.sum())
+    slip.loc[later, ["com_x_m", "head_x_m"]] = slip.loc[reach + 5, ["com_x_m", "head_x_m"]
+                                                       ].to_numpy() - 0.004
+    slip.loc[later, "com_z_m"] = slip.loc[reach + 5, "com_z_m"] - drop
+    slip.loc[later, "head_z_m"] = slip.loc[reach + 5, "head_z_m"] - drop
+    row = _classify(ANIMAL, slip, spec.gap_length_m)
+    assert row.head_bridged and not row.traversed
+    assert row.grip_failure and row.outcome == "fell"
