@@ -79,6 +79,17 @@ def dlt_project(coefs: ArrayLike, points: ArrayLike) -> NDArray[np.float64]:
         return h[..., :2] / h[..., 2:]
 
 
+def _point_pairs(object_points: ArrayLike, image_points: ArrayLike
+                 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
+    """Checked (N, 3) and (N, 2) arrays and the mask of rows finite in both."""
+    xyz = _as_array(object_points, 3, "object_points")
+    uv = _as_array(image_points, 2, "image_points")
+    if len(xyz) != len(uv):
+        raise GeometryError(f"object_points has {len(xyz)} rows but image_points has "
+                            f"{len(uv)}")
+    return xyz, uv, np.isfinite(xyz).all(axis=1) & np.isfinite(uv).all(axis=1)
+
+
 def _normaliser(points: NDArray[np.float64]) -> NDArray[np.float64]:
     """Hartley similarity (D+1, D+1): centroid to the origin, mean distance sqrt(D)."""
     dim = points.shape[1]
@@ -177,12 +188,7 @@ def fit_dlt(object_points: ArrayLike, image_points: ArrayLike) -> DltFit:
         Mismatched shapes, fewer than 6 finite pairs, coplanar or collinear object
         points, or a degenerate (rank-deficient) system.
     """
-    xyz_all = _as_array(object_points, 3, "object_points")
-    uv_all = _as_array(image_points, 2, "image_points")
-    if len(xyz_all) != len(uv_all):
-        raise GeometryError(f"object_points has {len(xyz_all)} rows but image_points has "
-                            f"{len(uv_all)}")
-    used = np.isfinite(xyz_all).all(axis=1) & np.isfinite(uv_all).all(axis=1)
+    xyz_all, uv_all, used = _point_pairs(object_points, image_points)
     n = int(used.sum())
     if n < MIN_POINTS:
         raise GeometryError(f"a DLT needs at least {MIN_POINTS} finite point pairs, got {n} "
@@ -438,12 +444,7 @@ def refine(
     GeometryError
         Fewer finite rows than 6 or than the parameters need.
     """
-    xyz_all = _as_array(object_points, 3, "object_points")
-    uv_all = _as_array(image_points, 2, "image_points")
-    if len(xyz_all) != len(uv_all):
-        raise GeometryError(f"object_points has {len(xyz_all)} rows but image_points has "
-                            f"{len(uv_all)}")
-    finite = np.isfinite(xyz_all).all(axis=1) & np.isfinite(uv_all).all(axis=1)
+    xyz_all, uv_all, finite = _point_pairs(object_points, image_points)
     unknown = set(distortion_terms) - set(DISTORTION_TERMS)
     if unknown:
         raise GeometryError(f"unknown distortion term(s) {', '.join(sorted(unknown))}; "
