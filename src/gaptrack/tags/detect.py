@@ -361,10 +361,9 @@ def _refine(
         ok[active] &= good
         q[active] = np.where(good[:, None, None], new, qa)
         move[active] = step
-        if it >= 2:
-            active = active[(step >= _CONVERGED) & good]
-        else:
-            active = active[good]
+        # converged: a ring pass, after at least one other ring pass, moved little
+        done = (step < _CONVERGED) & (it + ring_first[active] >= 2)
+        active = active[good & ~done]
         if active.size == 0:
             break
     # a true tag converges; a quad locked onto other structure keeps drifting
@@ -424,38 +423,57 @@ _SIDE_OUT = np.array([[0.0, -1.0], [1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
 _ALONG = _SIDE_START[:, None, :] + TAG_CELLS * _EDGE_T[None, :, None] * _SIDE_DIR[:, None, :]
 
 
+# ring-pass samples in cell coordinates: point = base + half * spread, where half is the
+# quad's profile half-width (cells); axes (side 4, along K, edge 2 (outer, inner), M)
+_RING_BASE = np.broadcast_to(
+    _ALONG[:, :, None, None, :] + np.array([0.0, -1.0])[None, None, :, None, None]
+    * _SIDE_OUT[:, None, None, None, :], (4, _EDGE_T.size, 2, _PROFILE_U.size, 2)).copy()
+_RING_SPREAD = np.broadcast_to(
+    _PROFILE_U[None, None, None, :, None] * _SIDE_OUT[:, None, None, None, :],
+    _RING_BASE.shape).copy()
+_PROFILE_MID = 0.5 * (_PROFILE_U[1:] + _PROFILE_U[:-1])
+_RISING = np.array([1.0, -1.0])[:, None]  # outer edge rises outward, inner edge falls
+
+
 def _ring_edge_points(
-    grey: NDArray[np.uint8], q: NDArray[np.float64], u: NDArray[np.float64] = _PROFILE_U
+    grey: NDArray[np.uint8], q: NDArray[np.float64]
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Outer-edge points (N, 4, K, 2) and weights (N, 4, K) from the black-ring centre line."""
+    """Outer-edge points (N, 4, K, 2) and weights (N, 4, K) from the black-ring centre line.
+
+    Each edge position is the centroid of its profile's derivative lobe, in units of
+    the half-width ``half`` around the current side (outer edge) or one cell inside it
+    (inner edge); the ring centre line lies at the mean of the two, and the outer edge
+    half a cell outside that: ``0.5 * half * (r_out + r_in)`` from the current side.
+    """
     hom = _homographies(q)
     cell_px = _side_lengths(q).mean(1) / TAG_CELLS  # (N,)
-    half = np.minimum(0.5, 3.0 / cell_px)[:, None]  # window half-width, cells
-    # outward offsets (cells) of samples around the outer (0) and inner (-1) ring edges
-    offs = np.stack([half * u, -1.0 + half * u], axis=1)  # (N, E=2, M)
-    along = _ALONG
-    cells = (
-        along[None, :, :, None, None, :]
-        + offs[:, None, None, :, :, None] * _SIDE_OUT[None, :, None, None, None, :]
-    )  # (N, 4, K, E, M, 2)
+    half = np.minimum(0.5, 3.0 / cell_px)  # window half-width, cells
+    cells = _RING_BASE + half[:, None, None, None, None, None] * _RING_SPREAD
     prof = _sample(grey, _apply(hom, cells))  # (N, 4, K, E, M)
-    grad = np.diff(prof, axis=-1)
-    mid = 0.5 * (offs[..., 1:] + offs[..., :-1])[:, None, None]  # (N, 1, 1, E, M-1)
-    rise = np.clip(grad[..., 0, :], 0.0, None)
-    fall = np.clip(-grad[..., 1, :], 0.0, None)
-    e_out = (rise * mid[..., 0, :]).sum(-1) / np.maximum(rise.sum(-1), 1e-6)
-    e_in = (fall * mid[..., 1, :]).sum(-1) / np.maximum(fall.sum(-1), 1e-6)
-    shift = 0.5 * (e_out + e_in) + 0.5  # outer edge offset from the current side, cells
-    edge = along[None] + shift[..., None] * _SIDE_OUT[None, :, None, :]  # (N, 4, K, 2)
-    return _apply(hom, edge), np.minimum(rise.max(-1), fall.max(-1))
+    lobe = np.clip(np.diff(prof, axis=-1) * _RISING, 0.0, None)  # (N, 4, K, E, M-1)
+    rel = (lobe @ _PROFILE_MID) / np.maximum(lobe.sum(-1), 1e-6)  # (N, 4, K, E)
+    shift = 0.5 * half[:, None, None] * rel.sum(-1)  # outer edge from the current side, cells
+    edge = _ALONG[None] + shift[..., None] * _SIDE_OUT[None, :, None, :]  # (N, 4, K, 2)
+    return _apply(hom, edge), lobe.max(-1).min(-1)
 
 
 def _apply(hom: NDArray[np.float64], pts: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Apply homographies (N, 3, 3) to points (N, ..., 2) in cell coordinates."""
+    """Apply homographies (N, 3, 3) to points (N or 1, ..., 2) in cell coordinates.
+
+    Many points per quad go through ``cv2.perspectiveTransform`` one quad at a time
+    (about 3x faster than numpy broadcasting); a few points per quad stay in numpy, where
+    the per-quad call overhead would dominate.
+    """
+    shape = (len(hom), *pts.shape[1:])
+    per_quad = int(np.prod(pts.shape[1:-1]))
+    if per_quad >= 256:
+        flat = np.broadcast_to(pts, shape).reshape(len(hom), per_quad, 1, 2)
+        return np.stack([cv2.perspectiveTransform(p, h) for p, h in zip(flat, hom, strict=True)]
+                        ).reshape(shape)
     h = hom.reshape(len(hom), 9, *([1] * (pts.ndim - 2)))
     x, y = pts[..., 0], pts[..., 1]
     den = h[:, 6] * x + h[:, 7] * y + h[:, 8]
-    out = np.empty(np.broadcast_shapes(pts.shape, (len(hom), *pts.shape[1:])))
+    out = np.empty(shape)
     out[..., 0] = (h[:, 0] * x + h[:, 1] * y + h[:, 2]) / den
     out[..., 1] = (h[:, 3] * x + h[:, 4] * y + h[:, 5]) / den
     return out

@@ -1,19 +1,23 @@
-"""Video tag tracking: full-frame detection, then windows around predicted positions.
+"""Video tag tracking: full-frame detection, then only near the tags already found.
 
 :func:`track` runs :func:`gaptrack.tags.detect.detect` on the first frame, every
 ``redetect_every`` frames, and on any frame where a tracked tag is not found again. On
-the other frames each tag is searched only in a square window around its predicted
-centre (constant velocity from its last two centres), of half-side
-``window_scale`` times the tag's last side plus the distance it moved last frame.
-Windows that overlap are merged, so each tag is searched once.
+the other frames each tag's quad is predicted from its last refined corners moved by its
+last frame-to-frame displacement (constant velocity), and refined and decoded directly
+from there: no thresholding or contour search. A tag whose predicted quad does not
+converge or does not decode to a tag (occlusion, a sudden jump) is searched for in a
+square window around its predicted centre, of half-side ``window_scale`` times the
+tag's last side plus the distance it moved last frame; overlapping windows are merged.
 
 The window search is the full-frame detector's candidate search applied to each crop,
 with the noise level and threshold offset of the last full-frame search; the candidates
-of all windows are then verified, refined and decoded together, in one batch (the
+of all windows are verified, refined and decoded together, in one batch (the
 refinement of a quad depends only on its own starting polygon). Window origins are
 multiples of the search's downscaling factor, so a tag well inside a window yields the
 same binary image, candidate polygon and therefore the same corners as a full-frame
-search of that frame.
+search of that frame. A predicted quad converges to the same edge fit from a different
+start, so its corners agree with full-frame detection to the refinement's convergence
+tolerance (about 0.01 px).
 """
 
 from __future__ import annotations
@@ -28,10 +32,13 @@ from gaptrack.tags.codebook import Codebook
 from gaptrack.tags.detect import (
     Detection,
     _check_options,
+    _decode,
     _detect_grey,
     _Levels,
+    _refine,
     _search,
     _search_scale,
+    _side_lengths,
     _verify,
     to_grey,
 )
@@ -95,74 +102,83 @@ def _track(
     frames: Iterator[NDArray], every: int, window_scale: float, options: tuple
 ) -> Iterator[list[Detection]]:
     align = max(_search_scale(options[2]), 1)
-    history: dict[int, list[NDArray[np.float64]]] = {}  # last two centres per tag
-    sides: dict[int, float] = {}
+    last: dict[int, Detection] = {}  # tracked tags: their detection in the last frame
+    steps: dict[int, NDArray[np.float64]] = {}  # their last frame-to-frame displacement
     levels: _Levels | None = None
     since = 0
     for frame in frames:
         found: list[Detection] | None = None
-        if levels is not None and since < every and history:
-            found = _windows(frame, history, sides, window_scale, align, options, levels)
+        if levels is not None and since < every and last:
+            found = _follow(frame, last, steps, window_scale, align, options, levels)
         if found is None:
-            grey = to_grey(frame)
-            found, levels = _detect_grey(grey, *options)
+            found, levels = _detect_grey(to_grey(frame), *options)
             since = 0
-            history = {d.tag_id: history.get(d.tag_id, [])[-1:] for d in found}
         since += 1
-        for d in found:
-            history[d.tag_id] = [*history.get(d.tag_id, [])[-1:], d.centre]
-            sides[d.tag_id] = float(
-                np.linalg.norm(d.corners - np.roll(d.corners, -1, axis=0), axis=1).max()
-            )
-        history = {k: v for k, v in history.items() if any(d.tag_id == k for d in found)}
+        steps = {d.tag_id: d.centre - last[d.tag_id].centre if d.tag_id in last
+                 else np.zeros(2) for d in found}
+        last = {d.tag_id: d for d in found}
         yield found
 
 
-def _windows(
+def _follow(
     frame: NDArray,
-    history: dict[int, list[NDArray[np.float64]]],
-    sides: dict[int, float],
+    last: dict[int, Detection],
+    steps: dict[int, NDArray[np.float64]],
     window_scale: float,
     align: int,
     options: tuple,
     levels: _Levels,
 ) -> list[Detection] | None:
-    """Detections in windows around predicted tag centres; None if a tag was lost."""
+    """Tracked tags in ``frame``: from predicted quads, else windows; None if one is lost."""
     if frame.ndim < 2 or frame.dtype == np.uint16:
         return None  # uint16 depth is a whole-frame property: convert the full frame
     h, w = frame.shape[:2]
-    boxes = []
-    for tag_id, centres in history.items():
-        last = centres[-1]
-        step = centres[-1] - centres[0] if len(centres) == 2 else np.zeros(2)
-        centre = last + step
-        half = window_scale * sides[tag_id] + float(np.abs(step).max()) + _MARGIN_PX
-        boxes.append([centre[0] - half, centre[1] - half, centre[0] + half, centre[1] + half])
-    windows = []
-    for x0, y0, x1, y1 in _merge(np.asarray(boxes)):
-        u0 = max(0, int(np.floor(x0 / align)) * align)
-        v0 = max(0, int(np.floor(y0 / align)) * align)
-        u1, v1 = min(w, int(np.ceil(x1))), min(h, int(np.ceil(y1)))
-        if u1 <= u0 or v1 <= v0:
-            return None
-        windows.append((u0, v0, u1, v1))
-    # one grey crop holding all windows; candidates of all windows verified together
-    bu0, bv0 = min(b[0] for b in windows), min(b[1] for b in windows)
-    bu1, bv1 = max(b[2] for b in windows), max(b[3] for b in windows)
-    grey = to_grey(frame[bv0:bv1, bu0:bu1])
     book, threshold, min_side_px, max_errors, refine = options
-    quads = [
-        _search(grey[v0 - bv0 : v1 - bv0, u0 - bu0 : u1 - bu0], threshold, min_side_px, levels)[0]
-        + np.array([u0 - bu0, v0 - bv0], dtype=np.float64)
-        for u0, v0, u1, v1 in windows
-    ]
-    dets = _verify(grey, np.concatenate(quads), book, min_side_px, max_errors, refine,
-                   levels.sigma)
-    offset = np.array([bu0, bv0], dtype=np.float64)
-    found = [Detection(d.tag_id, d.corners + offset, d.hamming, d.quality) for d in dets]
-    if not set(history) <= {d.tag_id for d in found}:
+    ids = list(last)
+    predicted = np.stack([last[t].corners + steps[t] for t in ids])
+    sides = _side_lengths(predicted).max(1)
+    moved = np.array([np.abs(steps[t]).max() for t in ids])
+    half = window_scale * sides + moved + _MARGIN_PX
+    centres = predicted.mean(1)
+    boxes = np.concatenate([centres - half[:, None], centres + half[:, None]], axis=1)
+    # one grey crop holding every window
+    bu0 = max(0, int(np.floor(boxes[:, 0].min() / align)) * align)
+    bv0 = max(0, int(np.floor(boxes[:, 1].min() / align)) * align)
+    bu1, bv1 = min(w, int(np.ceil(boxes[:, 2].max()))), min(h, int(np.ceil(boxes[:, 3].max())))
+    if bu1 <= bu0 or bv1 <= bv0:
         return None
-    return found
+    grey = to_grey(frame[bv0:bv1, bu0:bu1])
+    offset = np.array([bu0, bv0], dtype=np.float64)
+    found: list[Detection] = []
+    if refine:
+        quads, ok = _refine(grey, predicted - offset, np.ones(len(ids), dtype=bool),
+                             max_ring_passes=8)
+        quads = quads[ok & (_side_lengths(quads).min(1) >= min_side_px)]
+        if len(quads):
+            found = _decode(grey, quads, book, max_errors, levels.sigma)
+    lost = [k for k, t in enumerate(ids) if t not in {d.tag_id for d in found}]
+    if lost:
+        windows = []
+        for x0, y0, x1, y1 in _merge(boxes[lost]):
+            u0 = max(bu0, int(np.floor(x0 / align)) * align)
+            v0 = max(bv0, int(np.floor(y0 / align)) * align)
+            u1, v1 = min(bu1, int(np.ceil(x1))), min(bv1, int(np.ceil(y1)))
+            if u1 <= u0 or v1 <= v0:
+                return None
+            windows.append((u0 - bu0, v0 - bv0, u1 - bu0, v1 - bv0))
+        candidates = [
+            _search(grey[v0:v1, u0:u1], threshold, min_side_px, levels)[0]
+            + np.array([u0, v0], dtype=np.float64)
+            for u0, v0, u1, v1 in windows
+        ]
+        known = {d.tag_id for d in found}
+        found += [d for d in _verify(grey, np.concatenate(candidates), book, min_side_px,
+                                     max_errors, refine, levels.sigma)
+                  if d.tag_id not in known]
+        if not set(ids) <= {d.tag_id for d in found}:
+            return None
+    return sorted((Detection(d.tag_id, d.corners + offset, d.hamming, d.quality)
+                   for d in found), key=lambda d: d.tag_id)
 
 
 def _merge(boxes: NDArray[np.float64]) -> NDArray[np.float64]:
