@@ -173,19 +173,35 @@ def speed_table(results: dict[tuple[int, int], dict[str, float]]) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="small sizes, for a smoke test")
+    parser.add_argument("--speed-only", action="store_true", help="only the speed tables")
     args = parser.parse_args()
     n_acc, n_free, n_speed = (20, 200, 10) if args.quick else (400, 10000, 60)
     print(f"## Detector ({date.today()}, {platform.machine()}, {platform.processor() or '?'}, "
           f"Python {platform.python_version()}, OpenCV {cv2.__version__})\n")
+    if not args.speed_only:
+        quality(n_acc, n_free)
+    sizes = ((1280, 1024), (1920, 1080))
+    default_threads = cv2.getNumThreads()
+    for threads in sorted({1, default_threads}):
+        # gaptrack's detector is meant to run one call per core (files and frames in
+        # parallel); OpenCV's own threads (ArUco's, and the filters gaptrack calls) are
+        # shown both off and at OpenCV's default
+        cv2.setNumThreads(threads)
+        print(f"\n### Speed, OpenCV threads = {threads} (4 tags of 40-100 px per frame; "
+              "medians)\n")
+        print(speed_table({(w, h): speed(w, h, n_speed) for w, h in sizes}))
+    cv2.setNumThreads(default_threads)
+
+
+def quality(n_acc: int, n_free: int) -> None:
+    """Print the accuracy and false-positive tables."""
     print("### Accuracy, noise sigma 3\n")
     print(accuracy_table(accuracy(n_acc, 3.0, seed=1)))
     print("\n### Corner accuracy, noise sigma 2\n")
     print(accuracy_table(accuracy(n_acc // 2, 2.0, seed=2)))
     fp, n = false_positives(n_free)
     print(f"\n### False positives\n\n{fp} detections in {n} tag-free frames (1280x1024, "
-          "clutter, texture, noise sigma 3, uneven light).\n")
-    print("### Speed (single thread; 4 tags of 40-100 px per frame; medians)\n")
-    print(speed_table({(w, h): speed(w, h, n_speed) for w, h in ((1280, 1024), (1920, 1080))}))
+          "clutter, texture, noise sigma 3, uneven light).")
 
 
 if __name__ == "__main__":

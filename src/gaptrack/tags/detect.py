@@ -180,13 +180,18 @@ def to_grey(image: NDArray) -> NDArray[np.uint8]:
     return np.ascontiguousarray(image)
 
 
+def _histogram(values: NDArray[np.uint8]) -> NDArray[np.float64]:
+    """Counts of each grey level 0..255 in a uint8 array, shape (256,)."""
+    return cv2.calcHist([np.ascontiguousarray(values)], [0], None, [256], [0, 256]).ravel(
+    ).astype(np.float64)
+
+
 def _noise_sigma(grey: NDArray[np.uint8]) -> float:
     """Robust pixel-noise estimate from adjacent-pixel differences, grey levels."""
     rows = grey[:: max(1, grey.shape[0] // 128)]
     if rows.shape[1] < 2:
         return 0.0
-    diff = cv2.absdiff(rows[:, 1:], rows[:, :-1]).ravel()
-    cdf = np.cumsum(np.bincount(diff, minlength=256))
+    cdf = np.cumsum(_histogram(cv2.absdiff(rows[:, 1:], rows[:, :-1])))
     mad = float(np.searchsorted(cdf, 0.5 * cdf[-1]))
     return 1.4826 * mad / np.sqrt(2.0)
 
@@ -194,8 +199,7 @@ def _noise_sigma(grey: NDArray[np.uint8]) -> float:
 def _local_sigma(small: NDArray[np.uint8], mean: NDArray[np.uint8]) -> float:
     """Robust spread of pixel minus neighbourhood mean (noise plus texture), grey levels."""
     step = max(1, small.shape[0] // 64)
-    dev = cv2.absdiff(small[::step], mean[::step])
-    cdf = np.cumsum(np.bincount(dev.ravel(), minlength=256))
+    cdf = np.cumsum(_histogram(cv2.absdiff(small[::step], mean[::step])))
     half = 0.5 * cdf[-1]
     k = int(np.searchsorted(cdf, half))
     below = cdf[k - 1] if k else 0
