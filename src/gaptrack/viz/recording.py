@@ -384,12 +384,10 @@ def _info_markdown(trial_name: str, trial_info: Mapping[str, Any] | None,
 
 
 def trial_blueprint(camera_names: Sequence[str], *,
-                    eye: tuple[ArrayLike, ArrayLike] | None = None,
-                    play_state: str | None = None) -> rrb.Blueprint:
+                    eye: tuple[ArrayLike, ArrayLike] | None = None) -> rrb.Blueprint:
     """The default layout: 3-D track and plots on the left, one image per camera right.
 
-    ``eye`` is the 3-D view's initial ``(position, look_target)`` in the track frame;
-    ``play_state`` the time panel's (``"paused"``, ``"playing"`` or ``"following"``).
+    ``eye`` is the 3-D view's initial ``(position, look_target)`` in the track frame.
     """
     hidden = [f"- /world/cameras/{c}/video" for c in camera_names]
     controls = None if eye is None else rrb.EyeControls3D(
@@ -407,7 +405,7 @@ def trial_blueprint(camera_names: Sequence[str], *,
             rrb.Vertical(*cameras, rrb.TextDocumentView(origin="trial", name="trial"),
                          row_shares=[2] * len(camera_names) + [1]),
             column_shares=[3, 2]),
-        rrb.TimePanel(timeline="frame", play_state=play_state, state="collapsed"),
+        rrb.TimePanel(timeline="frame", state="collapsed"),
         collapse_panels=True)
 
 
