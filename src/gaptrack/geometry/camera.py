@@ -38,6 +38,9 @@ def distort_normalized(xy: ArrayLike, dist: ArrayLike) -> NDArray[np.float64]:
     return np.stack([xd, yd], axis=-1)
 
 
+_ZERO3 = np.zeros(3)
+
+
 @dataclass(frozen=True, eq=False)
 class Camera:
     """A calibrated camera.
@@ -65,6 +68,7 @@ class Camera:
     width: int
     height: int
     _k_inv: NDArray[np.float64] = field(init=False, repr=False)
+    _k_no_skew: NDArray[np.float64] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         for name, shape in (("K", (3, 3)), ("dist", (5,)), ("R", (3, 3)), ("t", (3,))):
@@ -75,6 +79,9 @@ class Camera:
         if not np.allclose(self.R @ self.R.T, np.eye(3), atol=1e-9):
             raise GeometryError(f"camera {self.name!r}: R is not a rotation matrix")
         object.__setattr__(self, "_k_inv", np.linalg.inv(self.K))
+        k_no_skew = self.K.copy()
+        k_no_skew[0, 1] = 0.0
+        object.__setattr__(self, "_k_no_skew", k_no_skew)
 
     @classmethod
     def look_at(
@@ -124,14 +131,18 @@ class Camera:
     def project(self, points_world: ArrayLike) -> NDArray[np.float64]:
         """Project world points (..., 3) to distorted pixel coordinates (..., 2).
 
-        Points behind the camera give NaN.
+        Points behind the camera give NaN. The lens model is OpenCV's (``projectPoints``,
+        called on camera-frame points so no rotation round trip enters), plus the skew
+        ``K[0, 1]``, which OpenCV ignores.
         """
         xc = self.to_camera(points_world)
-        z = xc[..., 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            xy = xc[..., :2] / z[..., None]
-        xy = np.where((z > 0)[..., None], xy, np.nan)
-        return self.normalized_to_pixels(distort_normalized(xy, self.dist))
+        flat = np.ascontiguousarray(xc.reshape(-1, 1, 3))
+        uv = cv2.projectPoints(flat, _ZERO3, _ZERO3, self._k_no_skew, self.dist)[0]
+        uv = uv.reshape(*xc.shape[:-1], 2)
+        if self.K[0, 1] != 0.0:
+            uv[..., 0] += self.K[0, 1] * (uv[..., 1] - self.K[1, 2]) / self.K[1, 1]
+        uv[xc[..., 2] <= 0] = np.nan
+        return uv
 
     def normalized_to_pixels(self, xy: ArrayLike) -> NDArray[np.float64]:
         """Distorted normalised coordinates (..., 2) to pixels (..., 2)."""

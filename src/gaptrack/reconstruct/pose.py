@@ -112,7 +112,8 @@ def _pnp_square(camera: Camera, model: NDArray, uv: NDArray) -> tuple[NDArray, N
 
 
 def estimate_pose(cameras: Mapping[str, Camera], sightings: Sequence[Sighting], *,
-                  corner_sigma_px: float = 0.1) -> TagPose:
+                  corner_sigma_px: float = 0.1,
+                  initial: tuple[NDArray, NDArray] | None = None) -> TagPose:
     """Pose of a rigid object from its model points seen in one or more cameras.
 
     Parameters
@@ -125,6 +126,9 @@ def estimate_pose(cameras: Mapping[str, Camera], sightings: Sequence[Sighting], 
         camera needs a whole tag (4 corners in model order).
     corner_sigma_px : float
         Expected corner noise, the floor of the uncertainty scale.
+    initial : (R, p), optional
+        A starting pose (e.g. from a tag already fitted to the same corners); default:
+        triangulation and a rigid fit, or PnP for one camera.
     """
     missing = sorted({s.camera for s in sightings if s.camera not in cameras})
     if missing:
@@ -132,20 +136,31 @@ def estimate_pose(cameras: Mapping[str, Camera], sightings: Sequence[Sighting], 
     if not sightings:
         raise GeometryError("a pose needs points seen by at least one camera")
     names = sorted({s.camera for s in sightings})
-    R0, p0 = _initial_pose(cameras, sightings, names)
-    model = [np.asarray(s.model, float) for s in sightings]
-    uv = [np.asarray(s.uv, float) for s in sightings]
-    cams = [cameras[s.camera] for s in sightings]
-    scale = max(float(np.ptp(np.vstack(model), axis=0).max()), 1e-6)
+    R0, p0 = _initial_pose(cameras, sightings, names) if initial is None else initial
+    # one block of model points and observations per camera: one projection call each
+    blocks = [(cameras[n],
+               np.vstack([np.asarray(s.model, float) for s in sightings if s.camera == n]),
+               np.vstack([np.asarray(s.uv, float) for s in sightings if s.camera == n]))
+              for n in names]
+    scale = max(float(np.ptp(np.vstack([b[1] for b in blocks]), axis=0).max()), 1e-6)
 
-    def residuals(x: NDArray) -> NDArray:
-        R = R0 @ Rotation.from_rotvec(x[:3]).as_matrix()
-        p = p0 + x[3:]
-        return np.concatenate([(cam.project(m @ R.T + p) - obs).ravel()
-                               for cam, m, obs in zip(cams, model, uv, strict=True)])
+    def stacked(x: NDArray) -> NDArray:
+        """Residuals (k, n) of k parameter vectors (k, 6) at once."""
+        R = R0 @ Rotation.from_rotvec(x[:, :3]).as_matrix()  # (k, 3, 3)
+        p = p0 + x[:, 3:]
+        return np.concatenate([
+            (cam.project(np.einsum("kij,pj->kpi", R, m) + p[:, None]) - obs).reshape(len(x), -1)
+            for cam, m, obs in blocks], axis=1)
 
-    fit = least_squares(residuals, np.zeros(6), method="lm",
-                        x_scale=np.r_[[0.01] * 3, [scale] * 3])
+    step = np.sqrt(np.finfo(float).eps)  # scipy's forward-difference step at x = 0
+
+    def jacobian(x: NDArray) -> NDArray:
+        """Forward differences, all six columns in one vectorised evaluation."""
+        res = stacked(x + np.vstack([np.zeros(6), step * np.eye(6)]))
+        return ((res[1:] - res[0]) / step).T
+
+    fit = least_squares(lambda x: stacked(x[None])[0], np.zeros(6), jac=jacobian,
+                        method="lm", x_scale=np.r_[[0.01] * 3, [scale] * 3])
     R = R0 @ Rotation.from_rotvec(fit.x[:3]).as_matrix()
     p = p0 + fit.x[3:]
     res = fit.fun
