@@ -26,7 +26,7 @@ import pandas as pd
 from gaptrack.config import load_config
 from gaptrack.io.tables import TRUTH_BODY, TRUTH_TRIAL, read_table
 from gaptrack.kinematics import classify_trial
-from gaptrack.reconstruct.session import reconstruct_session
+from gaptrack.session import reconstruct_session
 from gaptrack.synth.presets import ANIMAL, ROBOT
 from gaptrack.synth.studio import RenderSettings, simulate_session
 from gaptrack.synth.trial import TrialSpec
@@ -69,7 +69,7 @@ def run(preset, n: int, frames: int, out: Path, jobs: int,
                               gap_depth_m=cfg.track.gap_depth_m,
                               track_width_m=cfg.track.width_m).iloc[0]
         got = pd.read_parquet(out / "result" / trial.name / "trial.parquet").iloc[0] \
-            if status.status == "ok" else None
+            if status.status != "error" else None
         rows.append({"trial": trial.name, "gap_bl": trial.gap_length_m / preset.body.length_m,
                      "status": status.status if got is None else got.status,
                      "outcome_ok": got is not None and got.outcome == studio.outcome,

@@ -156,4 +156,10 @@ def test_cli_session_mode(tmp_path):
     assert (out / "calibration.parquet").exists()
     again = CliRunner().invoke(app, ["reconstruct", "--config",
                                      str(SAMPLES / "animal" / "session.toml"), "-o", str(out)])
-    assert again.exit_code == 1 and "--force" in again.output
+    assert again.exit_code == 0, again.output  # every stage cached
+    (out / "animal-gap0.8bl" / "detections.parquet").unlink()
+    (out / "animal-gap0.8bl" / "manifest.json").unlink()
+    (out / "animal-gap0.8bl" / "detections.parquet").write_bytes(b"not gaptrack's")
+    refused = CliRunner().invoke(app, ["reconstruct", "--config",
+                                       str(SAMPLES / "animal" / "session.toml"), "-o", str(out)])
+    assert refused.exit_code == 1 and "--force" in refused.output

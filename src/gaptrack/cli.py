@@ -392,6 +392,12 @@ def reconstruct(
     ] = None,
     jobs: Annotated[int | None, typer.Option(help="Worker processes (default: all cores).")] = (
         None),
+    scheduler: Annotated[
+        str | None,
+        typer.Option(help="Session on Dask: a scheduler address (tcp://host:8786), or slurm / "
+                          "pbs for a dask-jobqueue cluster of --jobs workers ([cluster] table "
+                          "of the config). Needs gaptrack[cluster]."),
+    ] = None,
     gap_length_m: Annotated[
         float | None,
         typer.Option(help="Single trial: gap length (inf: cliff) for kinematics and outcome."),
@@ -406,28 +412,31 @@ def reconstruct(
     from gaptrack.config import load_config
     from gaptrack.io.atomic import check_writable
     from gaptrack.reconstruct.run import reconstruct_trial
-    from gaptrack.reconstruct.session import reconstruct_session, write_trial
+    from gaptrack.session import reconstruct_session, write_trial
 
     cfg = load_config(config)
     bar, update = _progress_bar("detecting")
     if not videos:
         task = bar.task_ids[0]
 
-        def trial_progress(trial: str, done: int, total: int) -> None:
-            bar.update(task, description=f"reconstructing {trial}", completed=done,
-                       total=total)
+        def trial_progress(done: int, total: int, frames: int, _frames_total: int | None,
+                           trial: str) -> None:
+            bar.update(task, description=f"reconstructing {trial} ({frames} frames)",
+                       completed=done, total=total)
 
         with bar:
             statuses = reconstruct_session(cfg, output, calibration=calibration, force=force,
-                                           jobs=jobs, progress=trial_progress,
-                                           recording=recording)
+                                           jobs=jobs, scheduler=scheduler,
+                                           progress=trial_progress, recording=recording)
+        colours = {"ok": typer.colors.GREEN, "rejected": typer.colors.YELLOW}
         for st in statuses:
-            colour = typer.colors.GREEN if st.status == "ok" else typer.colors.RED
-            typer.secho(f"{st.trial}: {st.status}" + (f" ({st.message})" if st.message else ""),
-                        fg=colour)
-        failed = sum(st.status != "ok" for st in statuses)
-        typer.echo(f"{len(statuses) - failed} of {len(statuses)} trials reconstructed -> "
-                   f"{output}")
+            detail = "; ".join(filter(None, [st.outcome, st.reason, *st.warnings]))
+            typer.secho(f"{st.trial}: {st.status}" + (f" ({detail})" if detail else ""),
+                        fg=colours.get(st.status, typer.colors.RED))
+        failed = sum(st.status == "error" for st in statuses)
+        typer.echo(f"{len(statuses) - failed} of {len(statuses)} trials reconstructed "
+                   f"({sum(st.status == 'rejected' for st in statuses)} rejected), "
+                   f"{failed} failed -> {output} (session.parquet, run.log)")
         if failed:
             raise typer.Exit(1)
         return

@@ -17,21 +17,38 @@
     [body]                  # see gaptrack.body.model
     ...
 
-    [[trial]]               # optional: trials of a session
+    [[trial]]               # optional: trials of a session, one table each
     name = "t01"
-    folder = "trials/t01"
-    gap_length_m = 0.04               # or inf for a cliff
+    folder = "trials/t01"             # relative to this file
+    gap_length_m = 0.04               # or inf for a cliff; absent: no kinematics, no outcome
     individual = "A1"                 # optional: who ran it (statistics per individual)
 
-Errors name the file and the key.
+    [trials]                # optional: trials by folder (may be combined with [[trial]])
+    pattern = "trials/*"              # glob relative to this file; each folder is one trial,
+                                      # named after the folder, holding one video per camera
+    gap_length_m = 0.04               # optional: the gap length of every folder
+    table = "trials.csv"              # optional: values per folder, overriding the default
+
+``trials.table`` is a CSV file with a header row and the columns ``trial`` (a folder name
+the pattern matches), ``gap_length_m`` (a number or ``inf``; an empty cell takes the
+``[trials]`` default) and optionally ``individual``; other columns are ignored. Trial names
+must be unique across ``[[trial]]`` and the folders.
+
+Errors read ``file:line: message`` and name the key (a key that is absent: the line of its
+table). A malformed per-trial value (gap length, individual, in ``[[trial]]`` or the CSV)
+does not stop loading: it is kept in that trial's :attr:`TrialEntry.problem` so that a
+session run reports it for that trial only and runs the others.
 """
 
 from __future__ import annotations
 
+import csv
+import glob
 import math
+import re
 import tomllib
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +57,8 @@ from numpy.typing import NDArray
 from gaptrack.body.model import RigidBody, load_body
 from gaptrack.errors import ConfigError, InputError
 from gaptrack.geometry.rotations import rotation_about
+from gaptrack.kinematics.classify import ClassifyOptions
+from gaptrack.tags.codebook import LIST_NAMES
 
 
 @dataclass(frozen=True)
@@ -66,10 +85,17 @@ class TrackPlacement:
 
 @dataclass(frozen=True)
 class TrialEntry:
+    """One trial of a session: its folder of videos and what is known about it.
+
+    ``problem`` is empty, or says (``file:line: message``) why a per-trial value is
+    malformed; ``gap_length_m`` is then NaN.
+    """
+
     name: str
     folder: Path
     gap_length_m: float
     individual: str = ""
+    problem: str = ""
 
 
 @dataclass(frozen=True)
@@ -91,60 +117,292 @@ class PipelineConfig:
         return self.frame_offsets.get(camera, 0)
 
 
-def _table(data: Mapping, key: str, path: Path) -> Mapping:
+_HEADER = re.compile(r"^\s*(\[\[?)([^\[\]]+)\]\]?\s*(?:#.*)?$")
+_SEGMENT = re.compile(r"(.+?)\[(\d+)\]")
+
+
+def line_of(text: str, key: str) -> int:
+    """Line (from 1) of a dotted ``key`` in TOML ``text``.
+
+    ``key`` is e.g. ``session.fps``, ``trial[3].gap_length_m`` (the fourth ``[[trial]]``)
+    or ``body.tags[0].id``. An absent key gives the line of its table's header, an absent
+    table that of its parent (the document: line 1).
+    """
+    lines = text.splitlines()
+    spans: dict[tuple[str, int | None], tuple[int, int]] = {}
+    counts: dict[str, int] = {}
+    start, name = 1, ("", None)
+    for number, line in enumerate(lines, 1):
+        match = _HEADER.match(line)
+        if match is None:
+            continue
+        spans.setdefault(name, (start, number))
+        table = re.sub(r"[\s\"']", "", match[2])
+        index = None
+        if match[1] == "[[":
+            index = counts.get(table, 0)
+            counts[table] = index + 1
+        start, name = number, (table, index)
+    spans.setdefault(name, (start, len(lines) + 1))
+    parts = [(m[1], int(m[2])) if (m := _SEGMENT.fullmatch(seg)) else (seg, None)
+             for seg in key.split(".")]
+    while parts:
+        own = (".".join(n for n, _ in parts), parts[-1][1])
+        if own in spans:
+            return spans[own][0]
+        parent = (".".join(n for n, _ in parts[:-1]), parts[-2][1] if len(parts) > 1 else None)
+        if parent in spans:
+            first, stop = spans[parent]
+            assignment = re.compile(rf"^\s*[\"']?{re.escape(parts[-1][0])}[\"']?\s*=")
+            for number in range(first, stop):
+                if assignment.match(lines[number - 1]):
+                    return number
+            if parent[0]:
+                return first
+        parts = parts[:-1]
+    return 1
+
+
+@dataclass(frozen=True)
+class _Source:
+    """The config file being parsed: errors and problems located by key."""
+
+    path: Path
+    text: str
+
+    def at(self, key: str) -> str:
+        return f"{self.path}:{line_of(self.text, key)}"
+
+    def error(self, message: str, key: str, hint: str | None = None) -> ConfigError:
+        return ConfigError(message, hint=hint, path=self.path, line=line_of(self.text, key),
+                           key=key)
+
+
+def _syntax_error(err: tomllib.TOMLDecodeError, text: str, path: Path) -> ConfigError:
+    """tomllib's message as ``file:line: malformed TOML: ... (column C): <the line>``."""
+    message = str(err)
+    match = re.search(r"\s*\(at line (\d+), column (\d+)\)$", message)
+    lines = text.splitlines()
+    if match is None:
+        return ConfigError(f"malformed TOML: {message}", path=path, line=max(len(lines), 1))
+    line = int(match[1])
+    shown = lines[line - 1].strip() if line <= len(lines) else ""
+    return ConfigError(f"malformed TOML: {message[:match.start()]} (column {match[2]}): "
+                       f"{shown!r}", path=path, line=line)
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _table(data: Mapping, key: str, src: _Source, *, required: bool = True) -> Mapping:
     value = data.get(key)
+    if value is None and not required:
+        return {}
     if not isinstance(value, dict):
-        raise ConfigError(f"missing table [{key}]", path=path)
+        raise src.error(f"missing table [{key}]" if value is None else
+                        f"{key} must be a table ([{key}])", key)
     return value
 
 
+def _number(table: Mapping, key: str, prefix: str, src: _Source,
+            default: float | None = None, *, positive: bool = True) -> float:
+    """``table[key]`` as a float; ``default`` when absent (None: the key is required)."""
+    if key not in table:
+        if default is None:
+            raise src.error(f"missing key {prefix}{key}", prefix + key)
+        return default
+    value = table[key]
+    if not _is_number(value) or (positive and not value > 0):
+        kind = "a positive number" if positive else "a number"
+        raise src.error(f"{prefix}{key} must be {kind} (got {value!r})", prefix + key)
+    return float(value)
+
+
+def _gap_length(value: object) -> tuple[float, str]:
+    """A gap length from TOML or CSV (number, ``inf``), or NaN and what is wrong with it."""
+    try:
+        gap = float(value) if isinstance(value, str) or _is_number(value) else float("nan")
+    except ValueError:
+        gap = float("nan")
+    if gap > 0:
+        return gap, ""
+    return float("nan"), f"gap_length_m must be a positive number or inf (got {value!r})"
+
+
 def load_config(path: str | Path) -> PipelineConfig:
-    """Read and check a pipeline TOML file."""
+    """Read and check a pipeline TOML file (see the module docstring).
+
+    Raises
+    ------
+    InputError
+        The file is missing or unreadable.
+    ConfigError
+        Malformed TOML or a malformed session-wide value, as ``file:line: message``.
+    """
     path = Path(path)
     if not path.is_file():
         raise InputError("no such config file", path=path)
     try:
-        data = tomllib.loads(path.read_text())
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise InputError(f"cannot read config ({err})", path=path) from err
+    try:
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"malformed TOML: {err}", path=path) from err
-    session = _table(data, "session", path)
-    fps = session.get("fps")
-    if isinstance(fps, bool) or not isinstance(fps, int | float) or not fps > 0:
-        raise ConfigError("session.fps must be a positive number", path=path)
+        raise _syntax_error(err, text, path) from err
+    src = _Source(path, text)
+    try:
+        return _parse(data, src)
+    except ConfigError as err:
+        if err.line is not None or err.key is None:
+            raise
+        raise src.error(err.message, err.key, err.hint) from err
+
+
+def _parse(data: Mapping, src: _Source) -> PipelineConfig:
+    session = _table(data, "session", src)
+    fps = _number(session, "fps", "session.", src)
     cameras = session.get("cameras")
     if not isinstance(cameras, list) or not cameras or not all(isinstance(c, str)
                                                               for c in cameras):
-        raise ConfigError("session.cameras must be a non-empty list of names", path=path)
+        raise src.error(f"session.cameras must be a non-empty list of names (got {cameras!r})",
+                        "session.cameras")
     offsets = session.get("frame_offsets", {})
-    if not isinstance(offsets, dict) or not all(isinstance(v, int) for v in offsets.values()):
-        raise ConfigError("session.frame_offsets must map camera names to integers", path=path)
+    if not isinstance(offsets, dict) or not all(isinstance(v, int) and not isinstance(v, bool)
+                                                for v in offsets.values()):
+        raise src.error("session.frame_offsets must map camera names to integers",
+                        "session.frame_offsets")
     unknown = sorted(set(offsets) - set(cameras))
     if unknown:
-        raise ConfigError(f"session.frame_offsets names unknown camera(s) {unknown}", path=path)
-    track = _table(data, "track", path)
+        raise src.error(f"session.frame_offsets names unknown camera(s) {unknown}",
+                        "session.frame_offsets")
+    codebook = session.get("codebook")
+    if codebook is not None and codebook not in LIST_NAMES:
+        raise src.error(f"session.codebook must be one of {', '.join(LIST_NAMES)} "
+                        f"(got {codebook!r})", "session.codebook",
+                        hint="or leave it out to decode only the body's tag IDs")
+    track = _table(data, "track", src)
     origin = track.get("origin_m", [0.0, 0.0, 0.0])
-    if not isinstance(origin, list) or len(origin) != 3:
-        raise ConfigError("track.origin_m must be a list of three numbers", path=path)
+    if not isinstance(origin, list) or len(origin) != 3 or not all(map(_is_number, origin)):
+        raise src.error(f"track.origin_m must be a list of three numbers (got {origin!r})",
+                        "track.origin_m")
     placement = TrackPlacement(np.asarray(origin, dtype=float),
-                               math.radians(float(track.get("yaw_deg", 0.0))),
-                               float(track.get("width_m", 0.30)),
-                               float(track.get("gap_depth_m", float("nan"))))
-    body = load_body(_table(data, "body", path), path=path)
-    trials = []
-    for k, entry in enumerate(data.get("trial", [])):
+                               math.radians(_number(track, "yaw_deg", "track.", src, 0.0,
+                                                    positive=False)),
+                               _number(track, "width_m", "track.", src, 0.30),
+                               _number(track, "gap_depth_m", "track.", src, float("nan")))
+    body = load_body(_table(data, "body", src), path=src.path)
+    classify = _table(data, "classify", src, required=False)
+    options = {f.name for f in fields(ClassifyOptions)}
+    for key, value in classify.items():
+        if key not in options:
+            raise src.error(f"unknown classify option classify.{key} (options: "
+                            f"{', '.join(sorted(options))})", f"classify.{key}")
+        if not _is_number(value):
+            raise src.error(f"classify.{key} must be a number (got {value!r})",
+                            f"classify.{key}")
+    return PipelineConfig(src.path, fps, tuple(cameras), placement, body, dict(offsets),
+                          codebook, _trials(data, src),
+                          _table(data, "calibration", src, required=False), classify)
+
+
+def _trials(data: Mapping, src: _Source) -> tuple[TrialEntry, ...]:
+    """The ``[[trial]]`` entries, then the folders of ``[trials]``; names unique."""
+    entries: list[TrialEntry] = []
+    defined: dict[str, str] = {}
+
+    def add(entry: TrialEntry, where: str, key: str) -> None:
+        if entry.name in defined:
+            raise src.error(f"trial {entry.name!r} is defined twice: {defined[entry.name]} "
+                            f"and {where}", key, hint="give every trial its own name")
+        defined[entry.name] = where
+        entries.append(entry)
+
+    listed = data.get("trial", [])
+    if not isinstance(listed, list) or not all(isinstance(e, dict) for e in listed):
+        raise src.error("trial must be a list of [[trial]] tables", "trial")
+    base = src.path.parent
+    for k, entry in enumerate(listed):
         where = f"trial[{k}]."
-        if "name" not in entry or "folder" not in entry:
-            raise ConfigError(f"{where}name and {where}folder are required", path=path)
-        gap = entry.get("gap_length_m", float("nan"))
-        try:
-            gap = float(gap)
-        except (TypeError, ValueError):
-            raise ConfigError(f"{where}gap_length_m must be a number or \"inf\"",
-                              path=path) from None
-        if not gap > 0:
-            raise ConfigError(f"{where}gap_length_m must be positive", path=path)
-        trials.append(TrialEntry(str(entry["name"]), path.parent / str(entry["folder"]), gap,
-                                 str(entry.get("individual", ""))))
-    return PipelineConfig(path, float(fps), tuple(cameras), placement, body,
-                          dict(offsets), session.get("codebook"), tuple(trials),
-                          data.get("calibration", {}), data.get("classify", {}))
+        for key in ("name", "folder"):
+            if not isinstance(entry.get(key), str) or not entry[key]:
+                raise src.error(f"{where}{key} must be given as a non-empty string "
+                                f"(got {entry.get(key)!r})", where + key)
+        problems = []
+        gap, problem = (_gap_length(entry["gap_length_m"]) if "gap_length_m" in entry
+                        else (float("nan"), ""))
+        if problem:
+            problems.append(f"{src.at(where + 'gap_length_m')}: {where}{problem}")
+        individual = entry.get("individual", "")
+        if not isinstance(individual, str | int) or isinstance(individual, bool):
+            problems.append(f"{src.at(where + 'individual')}: {where}individual must be a "
+                            f"name (got {individual!r})")
+            individual = ""
+        add(TrialEntry(entry["name"], base / entry["folder"], gap, str(individual),
+                       "; ".join(problems)),
+            f"{src.at(where + 'name')} ([[trial]])", where + "name")
+    spec = _table(data, "trials", src, required=False)
+    if not spec:
+        return tuple(entries)
+    unknown = sorted(set(spec) - {"pattern", "gap_length_m", "table"})
+    if unknown:
+        raise src.error(f"unknown key trials.{unknown[0]} (keys: pattern, gap_length_m, "
+                        "table)", f"trials.{unknown[0]}")
+    pattern = spec.get("pattern")
+    if not isinstance(pattern, str) or not pattern:
+        raise src.error(f"trials.pattern must be a folder pattern such as \"trials/*\" "
+                        f"(got {pattern!r})", "trials.pattern")
+    folders = sorted(p for p in (base / f for f in glob.glob(pattern, root_dir=base))
+                     if p.is_dir())
+    if not folders:
+        raise src.error(f"trials.pattern {pattern!r} matches no folder in {base}",
+                        "trials.pattern")
+    default = float("nan")
+    if "gap_length_m" in spec:
+        default, problem = _gap_length(spec["gap_length_m"])
+        if problem:
+            raise src.error(f"trials.{problem}", "trials.gap_length_m")
+    rows = {}
+    if "table" in spec:
+        if not isinstance(spec["table"], str):
+            raise src.error(f"trials.table must be a CSV file name (got {spec['table']!r})",
+                            "trials.table")
+        rows = _trial_table(base / spec["table"], {f.name for f in folders}, src)
+    for folder in folders:
+        line, gap_text, individual = rows.get(folder.name, (0, "", ""))
+        gap, problem = _gap_length(gap_text) if gap_text else (default, "")
+        if problem:
+            problem = f"{base / spec['table']}:{line}: trial {folder.name}: {problem}"
+        add(TrialEntry(folder.name, folder, gap, individual, problem),
+            f"folder {folder} ({src.at('trials.pattern')}, trials.pattern)", "trials.pattern")
+    return tuple(entries)
+
+
+def _trial_table(path: Path, folders: set[str], src: _Source) -> dict[str, tuple[int, str, str]]:
+    """Rows of ``trials.table``: folder name -> (line, gap length text, individual)."""
+    try:
+        with path.open(newline="") as file:
+            reader = csv.DictReader(file)
+            header = [c.strip() for c in reader.fieldnames or []]
+            reader.fieldnames = header
+            missing = [c for c in ("trial", "gap_length_m") if c not in header]
+            if missing:
+                raise ConfigError(f"missing column(s) {', '.join(missing)} (columns: "
+                                  f"{', '.join(header) or 'none'})", path=path, line=1,
+                                  hint="the header row needs trial,gap_length_m[,individual]")
+            rows: dict[str, tuple[int, str, str]] = {}
+            for row in reader:
+                line = reader.line_num
+                name = (row["trial"] or "").strip()
+                if name not in folders:
+                    raise ConfigError(f"no folder named {name!r} matches trials.pattern "
+                                      f"({src.at('trials.pattern')})", path=path, line=line)
+                if name in rows:
+                    raise ConfigError(f"trial {name!r} is listed twice (lines "
+                                      f"{rows[name][0]} and {line})", path=path, line=line)
+                rows[name] = (line, (row["gap_length_m"] or "").strip(),
+                              (row.get("individual") or "").strip())
+    except (OSError, UnicodeDecodeError, csv.Error) as err:
+        raise src.error(f"trials.table: cannot read {path} ({err})", "trials.table") from err
+    return rows

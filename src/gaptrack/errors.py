@@ -2,7 +2,8 @@
 
 Every error a user can cause derives from :class:`GaptrackError`. The CLI prints
 ``message`` and ``hint`` on one line each and exits non-zero; library callers catch
-the specific subclass they care about.
+the specific subclass they care about. An error about a place in a file reads
+``path:line: message``.
 """
 
 from __future__ import annotations
@@ -15,11 +16,17 @@ class GaptrackError(Exception):
 
     exit_code = 1
 
-    def __init__(self, message: str, *, hint: str | None = None, path: str | Path | None = None):
+    def __init__(self, message: str, *, hint: str | None = None, path: str | Path | None = None,
+                 line: int | None = None):
         self.message = message
         self.hint = hint
         self.path = None if path is None else Path(path)
-        super().__init__(f"{path}: {message}" if path is not None else message)
+        self.line = line
+        if path is None:
+            where = None if line is None else f"line {line}"
+        else:
+            where = str(path) if line is None else f"{path}:{line}"
+        super().__init__(message if where is None else f"{where}: {message}")
 
 
 class InputError(GaptrackError):
@@ -31,7 +38,24 @@ class SchemaError(InputError):
 
 
 class ConfigError(GaptrackError):
-    """A configuration file or option is malformed or inconsistent."""
+    """A configuration file or option is malformed or inconsistent.
+
+    ``key`` names the offending key as a path (``session.fps``, ``trial[3].gap_length_m``,
+    ``body.tags[0].id``) so that a loader holding the file's text can add its line.
+    """
+
+    def __init__(self, message: str, *, hint: str | None = None, path: str | Path | None = None,
+                 line: int | None = None, key: str | None = None):
+        super().__init__(message, hint=hint, path=path, line=line)
+        self.key = key
+
+
+class OutputError(GaptrackError):
+    """An output cannot be written: its folder is not writable, or writing failed."""
+
+
+class DiskFullError(OutputError):
+    """The disk filled up while an output was written (nothing was left half-written)."""
 
 
 class GeometryError(GaptrackError):

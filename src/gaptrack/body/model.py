@@ -68,23 +68,23 @@ class RigidBody:
 def _vector(table: Mapping, key: str, where: str, path, default=None) -> NDArray[np.float64]:
     if key not in table:
         if default is None:
-            raise ConfigError(f"missing key {where}{key}", path=path)
+            raise ConfigError(f"missing key {where}{key}", path=path, key=where + key)
         return np.asarray(default, dtype=float)
     value = table[key]
     if not isinstance(value, list) or len(value) != 3 or not all(
             isinstance(v, int | float) and not isinstance(v, bool) for v in value):
-        raise ConfigError(f"{where}{key} must be a list of three numbers", path=path)
+        raise ConfigError(f"{where}{key} must be a list of three numbers (got {value!r})",
+                          path=path, key=where + key)
     return np.asarray(value, dtype=float)
 
 
-def _number(table: Mapping, key: str, where: str, path, default=None) -> float:
+def _number(table: Mapping, key: str, where: str, path) -> float:
     if key not in table:
-        if default is None:
-            raise ConfigError(f"missing key {where}{key}", path=path)
-        return default
+        raise ConfigError(f"missing key {where}{key}", path=path, key=where + key)
     value = table[key]
     if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
-        raise ConfigError(f"{where}{key} must be a positive number", path=path)
+        raise ConfigError(f"{where}{key} must be a positive number (got {value!r})", path=path,
+                          key=where + key)
     return float(value)
 
 
@@ -97,22 +97,31 @@ def load_body(table: Mapping, *, path: str | Path | None = None,
     where = "body."
     base = base or (Path(path).parent if path is not None else Path.cwd())
     length = _number(table, "length_m", where, path)
+    inertia = (None if table.get("inertia_kg_m2") is None
+               else _number(table, "inertia_kg_m2", where, path))
     template = TemplateBody(length, _number(table, "mass_kg", where, path),
-                            _number(table, "hip_height_m", where, path),
-                            table.get("inertia_kg_m2"))
+                            _number(table, "hip_height_m", where, path), inertia)
     tags_spec = table.get("tags")
     if not isinstance(tags_spec, list) or not tags_spec:
-        raise ConfigError("the body needs at least one [[body.tags]] entry", path=path)
+        raise ConfigError("the body needs at least one [[body.tags]] entry", path=path,
+                          key="body.tags")
     tags = []
     for k, spec in enumerate(tags_spec):
         w = f"body.tags[{k}]."
-        if not isinstance(spec.get("id"), int) or isinstance(spec.get("id"), bool):
-            raise ConfigError(f"missing or non-integer key {w}id", path=path)
+        if not isinstance(spec, Mapping):
+            raise ConfigError(f"body.tags[{k}] must be a table ([[body.tags]])", path=path,
+                              key=f"body.tags[{k}]")
+        if "id" not in spec:
+            raise ConfigError(f"missing key {w}id", path=path, key=w + "id")
+        if not isinstance(spec["id"], int) or isinstance(spec["id"], bool):
+            raise ConfigError(f"{w}id must be an integer tag ID (got {spec['id']!r})", path=path,
+                              key=w + "id")
+        if spec["id"] in {t.tag_id for t in tags}:
+            raise ConfigError(f"{w}id: tag {spec['id']} appears twice on the body", path=path,
+                              key=w + "id")
         angles = np.radians(_vector(spec, "rotation_deg", w, path, (0.0, 0.0, 0.0)))
         tags.append(TagPlacement(int(spec["id"]), _number(spec, "size_m", w, path),
                             euler_to_matrix(*angles), _vector(spec, "position_m", w, path)))
-    if len({t.tag_id for t in tags}) != len(tags):
-        raise ConfigError("a tag ID appears twice on the body", path=path)
     shape = None
     if "shape_points" in table:
         shape_path = base / str(table["shape_points"])
@@ -132,5 +141,6 @@ def load_body(table: Mapping, *, path: str | Path | None = None,
     elif shape is not None:
         head = shape[np.argmax(shape[:, 0])]
     else:
-        raise ConfigError("give body.head_m or body.shape_points (for the head)", path=path)
+        raise ConfigError("give body.head_m or body.shape_points (for the head)", path=path,
+                          key="body.head_m")
     return RigidBody(str(table.get("name", "body")), tuple(tags), head, template, shape)

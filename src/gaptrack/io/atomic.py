@@ -1,25 +1,36 @@
 """Atomic output: write to a temporary file beside the target, then rename.
 
 A crash never leaves a half-written file, and existing results are only replaced when
-the caller says ``force=True``.
+the caller says ``force=True``. A full disk or an unwritable folder is one
+:class:`~gaptrack.errors.OutputError` naming the file or folder; the temporary file is
+removed and the target left as it was.
 """
 
 from __future__ import annotations
 
+import errno
 import os
 import tempfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from gaptrack.errors import InputError, OutputExistsError
+from gaptrack.errors import DiskFullError, OutputError, OutputExistsError
 
 _UMASK = os.umask(0)
 os.umask(_UMASK)
 
 
 def check_writable(path: str | Path, *, force: bool) -> Path:
-    """Refuse to overwrite ``path`` without ``force``; create its parent folder."""
+    """Refuse to overwrite ``path`` without ``force``; create its folder, check it is writable.
+
+    Raises
+    ------
+    OutputExistsError
+        ``path`` exists and ``force`` is False.
+    OutputError
+        The folder cannot be created or written to.
+    """
     path = Path(path)
     if path.exists() and not force:
         raise OutputExistsError(
@@ -28,8 +39,19 @@ def check_writable(path: str | Path, *, force: bool) -> Path:
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as err:
-        raise InputError(f"cannot create folder: {err.strerror}", path=path.parent) from err
+        raise _write_error(err, path.parent, "cannot create the output folder") from err
+    if not os.access(path.parent, os.W_OK | os.X_OK):
+        raise OutputError("the output folder is not writable", path=path.parent,
+                          hint="choose another output folder or make this one writable")
     return path
+
+
+def _write_error(err: OSError, path: Path, what: str) -> OutputError:
+    """One-line error for an OSError while writing ``path`` (disk full told apart)."""
+    if err.errno == errno.ENOSPC or os.strerror(errno.ENOSPC) in str(err):
+        return DiskFullError(f"disk full while writing {path}",
+                             hint="free some space or choose another output folder")
+    return OutputError(f"{what}: {err.strerror or err}", path=path)
 
 
 @contextmanager
@@ -37,11 +59,16 @@ def atomic_path(path: str | Path, *, force: bool = True) -> Iterator[Path]:
     """Yield a temporary path in the target's folder; rename it onto ``path`` on success.
 
     The temporary file keeps the target's suffix so that writers choosing a format by
-    extension (matplotlib, OpenCV) still work.
+    extension (matplotlib, OpenCV) still work. An OSError raised inside the block (by the
+    writer) becomes an :class:`~gaptrack.errors.OutputError` (``DiskFullError`` for
+    ``ENOSPC``).
     """
     path = check_writable(path, force=force)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f"{path.suffix}.part{path.suffix}",
-                               dir=path.parent)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.",
+                                   suffix=f"{path.suffix}.part{path.suffix}", dir=path.parent)
+    except OSError as err:
+        raise _write_error(err, path, "cannot write") from err
     os.close(fd)
     tmp_path = Path(tmp)
     try:
@@ -50,7 +77,7 @@ def atomic_path(path: str | Path, *, force: bool = True) -> Iterator[Path]:
         os.replace(tmp_path, path)
     except OSError as err:
         tmp_path.unlink(missing_ok=True)
-        raise InputError(f"cannot write: {err.strerror or err}", path=path) from err
+        raise _write_error(err, path, "cannot write") from err
     except BaseException:
         tmp_path.unlink(missing_ok=True)
         raise

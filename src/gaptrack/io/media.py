@@ -2,6 +2,12 @@
 
 Every reader yields grey or colour frames exactly as stored (uint8 or uint16); callers
 convert. Videos are streamed frame by frame, never held in memory whole.
+
+Frame indices of a video come from its presentation timestamps: a high-speed camera that
+drops frames leaves jumps in the timestamps, and the frames after a jump keep their true
+index (``round((pts - first_pts) / frame_period)``) rather than shifting down. The
+timestamps are read from the container's packets (PyAV, nothing decoded); a container
+without usable timestamps is indexed frame by frame.
 """
 
 from __future__ import annotations
@@ -26,7 +32,12 @@ IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".pp
 
 @dataclass(frozen=True)
 class MediaInfo:
-    """What a media file holds: frame count (1 for an image), rate and size."""
+    """What a media file holds: frame count (1 for an image), rate and size.
+
+    ``n_frames`` counts frame indices from the first stored frame to the last, dropped
+    ones included; ``dropped`` lists the indices with no stored frame (a video whose
+    timestamps jump) and ``fps`` is the stream's rate from its timestamps.
+    """
 
     path: Path
     n_frames: int
@@ -34,6 +45,54 @@ class MediaInfo:
     width: int
     height: int
     is_video: bool
+    dropped: tuple[int, ...] = ()
+
+    @property
+    def n_dropped(self) -> int:
+        return len(self.dropped)
+
+    def dropped_summary(self, most: int = 10) -> str:
+        """``"N dropped frames (timestamps jump at frames a, b, ...)"``, or ``""``."""
+        if not self.dropped:
+            return ""
+        gaps = [f for k, f in enumerate(self.dropped) if k == 0 or self.dropped[k - 1] != f - 1]
+        shown = ", ".join(map(str, gaps[:most])) + (", ..." if len(gaps) > most else "")
+        plural = "s" if self.n_dropped > 1 else ""
+        return f"{self.n_dropped} dropped frame{plural} (timestamps jump at frames {shown})"
+
+
+@dataclass(frozen=True)
+class _Clock:
+    """A video's frame timing from its packets' presentation timestamps."""
+
+    fps: float
+    indices: NDArray[np.int64]
+    """Frame index of every stored frame, in presentation order."""
+
+
+def _clock(path: Path) -> _Clock | None:
+    """Frame timing from the container's timestamps; None when they are unusable."""
+    import av
+
+    try:
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            time_base = float(stream.time_base)
+            declared = float(stream.guessed_rate or 0)
+            pts = np.sort(np.fromiter((p.pts for p in container.demux(stream)
+                                       if p.pts is not None and not p.is_discard), np.int64))
+    except (av.FFmpegError, IndexError, TypeError):  # no video stream, no time base
+        return None
+    steps = np.diff(pts)
+    if len(steps) == 0 or steps.min() <= 0:
+        return None
+    fps = 1.0 / (float(steps[steps < 1.5 * np.median(steps)].mean()) * time_base)
+    if abs(declared / fps - 1) < 0.01:
+        fps = declared  # the exact rate, where the timestamps agree with it
+    indices = np.rint((pts - pts[0]) * time_base * fps).astype(np.int64)
+    if np.diff(indices).min() <= 0:
+        return None
+    return _Clock(fps, indices)
 
 
 def is_image(path: str | Path) -> bool:
@@ -67,7 +126,12 @@ def probe(path: str | Path) -> MediaInfo:
         height = int(capture.get(cv2.CAP_PROP_FRAME_HEIGHT))
     finally:
         capture.release()
-    return MediaInfo(path, n, fps, width, height, True)
+    clock = _clock(path)
+    if clock is None:
+        return MediaInfo(path, n, fps, width, height, True)
+    n = int(clock.indices[-1]) + 1
+    dropped = np.setdiff1d(np.arange(n), clock.indices)
+    return MediaInfo(path, n, clock.fps, width, height, True, tuple(dropped.tolist()))
 
 
 def _open_video(path: Path) -> cv2.VideoCapture:
@@ -75,7 +139,7 @@ def _open_video(path: Path) -> cv2.VideoCapture:
         raise InputError("no such file", path=path)
     capture = cv2.VideoCapture(str(path))
     if not capture.isOpened():
-        raise InputError("not a readable video", path=path,
+        raise InputError("not a readable video (unknown format, corrupt or truncated)", path=path,
                          hint="use a format OpenCV reads (MP4, AVI, MOV, ...) or image files")
     ok, _ = capture.read()
     if not ok:
@@ -88,8 +152,9 @@ def _open_video(path: Path) -> cv2.VideoCapture:
 def iter_frames(path: str | Path, *, grey: bool = True) -> Iterator[tuple[int, NDArray]]:
     """Yield ``(frame_index, frame)`` for an image (one frame) or a video.
 
-    With ``grey=True`` colour frames are converted to one channel; 16-bit images are
-    passed through unchanged.
+    A video's indices follow its timestamps, so they skip dropped frames (see the module
+    docstring). With ``grey=True`` colour frames are converted to one channel; 16-bit
+    images are passed through unchanged.
     """
     path = Path(path)
     if is_image(path):
@@ -97,14 +162,22 @@ def iter_frames(path: str | Path, *, grey: bool = True) -> Iterator[tuple[int, N
         yield 0, to_grey(image, path) if grey else image
         return
     capture = _open_video(path)
+    clock = _clock(path)
     try:
-        index = 0
-        while True:
-            ok, frame = capture.read()
-            if not ok:
-                break
+        ok, frame = capture.read()
+        if clock is None:
+            index = 0
+            while ok:
+                yield index, to_grey(frame, path) if grey else frame
+                index += 1
+                ok, frame = capture.read()
+            return
+        first_ms = capture.get(cv2.CAP_PROP_POS_MSEC)
+        per_ms = 1e-3 * clock.fps
+        while ok:
+            index = round((capture.get(cv2.CAP_PROP_POS_MSEC) - first_ms) * per_ms)
             yield index, to_grey(frame, path) if grey else frame
-            index += 1
+            ok, frame = capture.read()
     finally:
         capture.release()
 
@@ -130,6 +203,8 @@ class VideoWriter:
     cannot encode H.264). ``crf`` sets the quality (lower is better; 18 is visually
     lossless). Use as a context manager: the file appears under its final name only
     after a clean close, so an interrupted render never leaves a truncated video.
+    ``write(frame, index)`` stamps a frame with its index at ``fps``; skipping indices
+    leaves timestamp jumps, as a camera that dropped frames does.
     """
 
     def __init__(self, path: str | Path, fps: float, size: tuple[int, int], *,
@@ -139,6 +214,7 @@ class VideoWriter:
         self._ctx = None
         self._container = None
         self._stream = None
+        self._next = 0
 
     def __enter__(self) -> VideoWriter:
         from fractions import Fraction
@@ -154,24 +230,37 @@ class VideoWriter:
             stream.width, stream.height = self.size
             stream.pix_fmt = "yuv420p"
             stream.options = {"crf": str(self.crf), "preset": "fast"}
+            stream.codec_context.time_base = 1 / rate
             self._stream = stream
         except (av.FFmpegError, ValueError) as err:
             self._ctx.__exit__(type(err), err, None)
             raise InputError(f"cannot open an H.264 video writer ({err})", path=self.path) from err
         return self
 
-    def write(self, frame: NDArray[np.uint8]) -> None:
+    def write(self, frame: NDArray[np.uint8], index: int | None = None) -> None:
+        """Append ``frame``, as frame ``index`` (default: the one after the last)."""
         import av
 
         if frame.dtype != np.uint8 or frame.shape != (self.size[1], self.size[0]):
             raise InputError(f"frame must be uint8 of shape {(self.size[1], self.size[0])}",
                              path=self.path)
-        for packet in self._stream.encode(av.VideoFrame.from_ndarray(frame, format="gray")):
+        index = self._next if index is None else index
+        if index < self._next:
+            raise InputError(f"frame index {index} does not follow the last one "
+                             f"({self._next - 1})", path=self.path)
+        picture = av.VideoFrame.from_ndarray(frame, format="gray")
+        picture.pts, picture.time_base = index, self._stream.codec_context.time_base
+        self._next = index + 1
+        for packet in self._stream.encode(picture):
             self._container.mux(packet)
 
     def __exit__(self, exc_type, exc, tb) -> bool:
-        if exc_type is None:
-            for packet in self._stream.encode():
-                self._container.mux(packet)
-        self._container.close()
+        try:
+            if exc_type is None:
+                for packet in self._stream.encode():
+                    self._container.mux(packet)
+            self._container.close()
+        except OSError as err:  # e.g. the disk filled up: the temporary file goes too
+            if exc_type is None:
+                exc_type, exc, tb = type(err), err, err.__traceback__
         return bool(self._ctx.__exit__(exc_type, exc, tb))

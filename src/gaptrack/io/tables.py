@@ -227,6 +227,18 @@ template_d_bl float64 BL | template_d_m in body lengths
 template_traversed bool - | the template predicts traversal (d > L)
 """))
 
+SESSION = TableSchema("session", "trial of a session run (OUT/session.parquet)", _cols("""
+trial string - | trial name
+status string - | ok, rejected (by the trial classification) or error
+reason string - | why the trial was rejected or failed (one line)
+outcome string - | traversed or fell (accepted trials with a gap length)
+stages_run string - | stages computed in this run, comma-separated (detect, poses, ...)
+stages_cached string - | stages found up to date and skipped, comma-separated
+seconds float64 s | wall time of the trial in this run
+n_frames int64 - | trial frames reconstructed (0: the trial failed before its poses)
+warnings string - | what the trial could not do fully, separated by "; "
+"""))
+
 TRUTH_TRIAL = TableSchema("truth_trial", "simulated trial (studio ground truth)", _cols("""
 trial string - | trial name
 preset string - | studio preset (animal, robot)
@@ -284,8 +296,8 @@ visible bool - | all corners inside the image, printed face toward the camera, n
 
 TABLES: dict[str, TableSchema] = {
     s.name: s
-    for s in (CAMERAS, CALIBRATION, DETECTIONS, POSES, BODY, KINEMATICS, TRIAL, TRUTH_TRIAL,
-              TRUTH_BODY, TRUTH_TAGS, TRUTH_CORNERS)
+    for s in (CAMERAS, CALIBRATION, DETECTIONS, POSES, BODY, KINEMATICS, TRIAL, SESSION,
+              TRUTH_TRIAL, TRUTH_BODY, TRUTH_TAGS, TRUTH_CORNERS)
 }
 
 

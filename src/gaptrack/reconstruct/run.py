@@ -14,7 +14,7 @@ point.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -63,6 +63,8 @@ def check_inputs(videos: Sequence[Path], cameras: Sequence[Camera],
     lengths = {}
     for name, path in by_camera.items():
         info = probe(path)
+        if info.dropped:
+            warnings.append(f"camera {name}: {info.dropped_summary()}")
         cam = calibrated[name]
         if (info.width, info.height) != (cam.width, cam.height):
             raise InputError(f"video is {info.width}x{info.height} but camera {name} was "
@@ -101,23 +103,33 @@ def _pose_row(frame: int, fps: float, pose: TagPose | None, config: PipelineConf
     return row
 
 
-def reconstruct_trial(videos: Sequence[str | Path], cameras: Sequence[Camera],
-                      config: PipelineConfig, *, jobs: int | None = None,
-                      progress: Callable[[int, int], None] | None = None,
-                      gap_length_m: float | None = None, trial_name: str = "trial",
-                      individual: str = "") -> TrialResult:
-    """Detect, then estimate every tag's and the body's pose in every trial frame.
+def detection_options(config: PipelineConfig) -> DetectOptions:
+    """Detector options of a config: its code list, or the body's own tag IDs."""
+    ids = tuple(config.body.tag_ids) if config.codebook is None else None
+    return DetectOptions(config.codebook or "master", ids)
 
-    With ``gap_length_m`` (``inf`` for a cliff) the kinematics and the trial's
-    classification are computed too (:mod:`gaptrack.kinematics`).
+
+def detect_trial(by_camera: Mapping[str, Path], config: PipelineConfig, *,
+                 jobs: int | None = None,
+                 progress: Callable[[int, int], None] | None = None) -> pd.DataFrame:
+    """The ``detections`` table of a trial's videos (camera -> video, from check_inputs)."""
+    return detect_files(list(by_camera.values()), detection_options(config), jobs=jobs,
+                        progress=progress)
+
+
+def estimate_poses(detections: pd.DataFrame, by_camera: Mapping[str, Path],
+                   cameras: Sequence[Camera], config: PipelineConfig
+                   ) -> tuple[pd.DataFrame, pd.DataFrame, list[str]]:
+    """Tag and body poses in every trial frame from a trial's detections.
+
+    Returns
+    -------
+    poses, body : the ``poses`` and ``body`` tables (track frame).
+    warnings : what could not be computed (duplicate IDs, degenerate frames, unseen body).
     """
-    videos = [Path(v) for v in videos]
-    by_camera, warnings = check_inputs(videos, cameras, config)
     calibrated = {c.name: c for c in cameras if c.name in by_camera}
     body = config.body
-    ids = tuple(body.tag_ids) if config.codebook is None else None
-    options = DetectOptions(config.codebook or "master", ids)
-    detections = detect_files(list(by_camera.values()), options, jobs=jobs, progress=progress)
+    warnings = []
     det = detections[detections.tag_id.isin(body.tag_ids)]
     corners = det[[f"{a}{i}" for i in range(4) for a in "uv"]].to_numpy().reshape(-1, 4, 2)
     trial_frame = det.frame.to_numpy() - np.array([config.offset(c) for c in det.camera])
@@ -137,7 +149,7 @@ def reconstruct_trial(videos: Sequence[str | Path], cameras: Sequence[Camera],
     tag_rows, body_rows = [], []
     for f in range(n_frames):
         in_frame = seen.get(f, {})
-        sightings = []
+        sightings, poses = [], []
         for tag in body.tags:
             obs = {c: uv for c, uv in in_frame.get(tag.tag_id, {}).items() if uv is not None}
             pose = None
@@ -151,11 +163,20 @@ def reconstruct_trial(videos: Sequence[str | Path], cameras: Sequence[Camera],
             tag_rows.append(_pose_row(f, config.fps, pose, config,
                                       {"tag_id": tag.tag_id,
                                        "n_cameras": 0 if pose is None else pose.n_cameras}))
+            poses.append(pose)
             sightings += [Sighting(c, tag.corners(), uv) for c, uv in obs.items()]
         bpose = None
         if sightings:
+            # one tag seen: the body pose is that tag's pose moved by its placement
+            seen_tags = [(t, tp) for t, tp in zip(body.tags, poses, strict=True)
+                         if tp is not None]
+            start = None
+            if len(seen_tags) == 1:
+                tag, tp = seen_tags[0]
+                R = tp.R @ tag.R.T
+                start = (R, tp.p - R @ tag.centre)
             try:
-                bpose = estimate_pose(calibrated, sightings)
+                bpose = estimate_pose(calibrated, sightings, initial=start)
             except GeometryError as err:
                 warnings.append(f"frame {f}, body: {err.message}")
         n_tags = sum(1 for t in body.tags if any(v is not None for v in
@@ -165,18 +186,42 @@ def reconstruct_trial(videos: Sequence[str | Path], cameras: Sequence[Camera],
                                     "n_cameras": 0 if bpose is None else bpose.n_cameras}))
     if not any(r.get("_p") is not None for r in body_rows):
         warnings.append(f"the body's tag(s) {body.tag_ids} were never seen")
-    body_table = _body_frame(body_rows, body)
+    return _poses_frame(tag_rows), _body_frame(body_rows, body), warnings
+
+
+def trial_kinematics(body_table: pd.DataFrame, config: PipelineConfig, *,
+                     gap_length_m: float, trial_name: str = "trial",
+                     individual: str = "") -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The ``kinematics`` and one-row ``trial`` tables of a body table (gaptrack.kinematics)."""
+    from gaptrack.kinematics import ClassifyOptions, classify_trial, kinematics
+
+    kin = kinematics(body_table, config.fps)
+    trial = classify_trial(body_table, trial=trial_name, fps=config.fps, model=config.body,
+                           gap_length_m=gap_length_m, gap_depth_m=config.track.gap_depth_m,
+                           track_width_m=config.track.width_m,
+                           options=ClassifyOptions.from_table(dict(config.classify)),
+                           individual=individual)
+    return kin, trial
+
+
+def reconstruct_trial(videos: Sequence[str | Path], cameras: Sequence[Camera],
+                      config: PipelineConfig, *, jobs: int | None = None,
+                      progress: Callable[[int, int], None] | None = None,
+                      gap_length_m: float | None = None, trial_name: str = "trial",
+                      individual: str = "") -> TrialResult:
+    """Detect, then estimate every tag's and the body's pose in every trial frame.
+
+    With ``gap_length_m`` (``inf`` for a cliff) the kinematics and the trial's
+    classification are computed too (:mod:`gaptrack.kinematics`).
+    """
+    by_camera, warnings = check_inputs([Path(v) for v in videos], cameras, config)
+    detections = detect_trial(by_camera, config, jobs=jobs, progress=progress)
+    poses, body, pose_warnings = estimate_poses(detections, by_camera, cameras, config)
     kin = trial = None
     if gap_length_m is not None:
-        from gaptrack.kinematics import ClassifyOptions, classify_trial, kinematics
-
-        kin = kinematics(body_table, config.fps)
-        trial = classify_trial(body_table, trial=trial_name, fps=config.fps, model=body,
-                               gap_length_m=gap_length_m, gap_depth_m=config.track.gap_depth_m,
-                               track_width_m=config.track.width_m,
-                               options=ClassifyOptions.from_table(dict(config.classify)),
-                               individual=individual)
-    return TrialResult(detections, _poses_frame(tag_rows), body_table, warnings, kin, trial)
+        kin, trial = trial_kinematics(body, config, gap_length_m=gap_length_m,
+                                      trial_name=trial_name, individual=individual)
+    return TrialResult(detections, poses, body, warnings + pose_warnings, kin, trial)
 
 
 def _poses_frame(rows: list[dict]) -> pd.DataFrame:

@@ -8,6 +8,7 @@ loop keeps plain arrays; the table is built once at the end.
 from __future__ import annotations
 
 import os
+from collections import deque
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
@@ -70,14 +71,20 @@ def camera_name(path: str | Path) -> str:
 
 
 def _detect_file(path: str, options: DetectOptions, queue=None) -> dict[str, np.ndarray]:
-    """Detect every frame of one file; returns column arrays (no pandas in the loop)."""
+    """Detect every frame of one file; returns column arrays (no pandas in the loop).
+
+    Frames keep the indices :func:`iter_frames` gives them (a video's timestamps), so
+    detections after dropped frames land on their true frame numbers.
+    """
     book = options.codebook()
     frames, ids, corners, hamming, quality = [], [], [], [], []
     done = 0
     kwargs = {"codebook": book, "threshold": options.threshold,
               "min_side_px": options.min_side_px}
     if options.tracking and not is_image(path):
-        per_frame = enumerate(track((f for _, f in iter_frames(path)), **kwargs))
+        indices: deque[int] = deque()  # of the frames handed to track, not yet returned
+        frames_in = (indices.append(i) or f for i, f in iter_frames(path))
+        per_frame = ((indices.popleft(), found) for found in track(frames_in, **kwargs))
     else:
         per_frame = ((index, detect(frame, **kwargs)) for index, frame in iter_frames(path))
     for index, found in per_frame:
@@ -145,7 +152,7 @@ def detect_files(paths: Sequence[str | Path], options: DetectOptions | None = No
     paths = [str(p) for p in paths]
     if not paths:
         raise InputError("no input files given")
-    total = sum(probe(p).n_frames for p in paths)
+    total = sum(info.n_frames - info.n_dropped for info in map(probe, paths))
     jobs = max(1, min(jobs or os.cpu_count() or 1, len(paths)))
     results: dict[str, dict] = {}
     done = 0

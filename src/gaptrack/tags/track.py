@@ -117,6 +117,8 @@ def _track(
         steps = {d.tag_id: d.centre - last[d.tag_id].centre if d.tag_id in last
                  else np.zeros(2) for d in found}
         last = {d.tag_id: d for d in found}
+        if len(last) < len(found):
+            last = {}  # an ID seen twice: which copy is which is unknown, search full frames
         yield found
 
 

@@ -1,0 +1,270 @@
+"""Session-at-scale benchmark (issue 8): end-to-end vs decode, --jobs scaling, memory,
+fault injection with a kill -9 and resume.
+
+Run from the repository root (renders first; about an hour on 2 cores)::
+
+    python benchmarks/bench_pipeline.py [--trials 20] [--frames 500] [--out DIR]
+
+1. **End to end vs decode.** A studio robot trial (3 cameras, 1920x1080, ``--frames``
+   frames) is reconstructed by ``reconstruct_session`` (detection, poses, kinematics,
+   outcome, recording; the calibration is made once beforehand, as a session does) and,
+   alternately in the same run, its videos are only decoded, with the same number of
+   worker processes. Medians of the repeats.
+2. **Scaling.** A ``--trials``-trial animal session (3 cameras, 1280x1024) reconstructed
+   with ``jobs=1`` and ``jobs=2``, fresh output folders, alternately.
+3. **Memory.** Peak resident memory of a process reconstructing one robot trial of
+   ``N`` and of ``4 N`` frames.
+4. **Faults and resume.** A copy of the scaling session with a truncated video, a missing
+   camera, a corrupt video and a malformed gap length; a run is killed with SIGKILL once
+   half the trials are done, then re-run; every Parquet file is read back.
+
+Prints a Markdown report (paste it into docs/benchmarks.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import resource
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from datetime import date
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from gaptrack.config import load_config
+from gaptrack.io.media import iter_frames
+from gaptrack.session import reconstruct_session
+from gaptrack.synth.presets import ANIMAL, ROBOT
+from gaptrack.synth.studio import RenderSettings, simulate_session
+from gaptrack.synth.trial import TrialSpec
+
+SETTINGS = RenderSettings(supersample=2)
+
+
+def _render(preset, names_frames: list[tuple[str, int]], out: Path, jobs: int) -> Path:
+    if (out / "session.toml").exists():
+        return out
+    rng = np.random.default_rng(len(names_frames))
+    specs = [(name, TrialSpec(0.8 * preset.body.length_m,
+                              preset.speed_m_s * rng.uniform(0.7, 1.2),
+                              np.radians(rng.uniform(0, 10)), n_frames=frames,
+                              encounter_fraction=0.3, phase=rng.uniform(0, 2 * np.pi)))
+             for name, frames in names_frames]
+    return simulate_session(preset, specs, out, settings=SETTINGS, force=True, jobs=jobs)
+
+
+def _decode(path: Path) -> int:
+    return sum(1 for _ in iter_frames(path))
+
+
+def _decode_all(videos: list[Path], jobs: int) -> float:
+    t0 = time.perf_counter()
+    if jobs <= 1:
+        for v in videos:
+            _decode(v)
+    else:
+        with ProcessPoolExecutor(min(jobs, len(videos))) as pool:
+            list(pool.map(_decode, videos))
+    return time.perf_counter() - t0
+
+
+def _reconstruct(config: Path, out: Path, calibration: Path | None, jobs: int,
+                 recording: bool = True) -> tuple[float, list]:
+    shutil.rmtree(out, ignore_errors=True)
+    t0 = time.perf_counter()
+    reports = reconstruct_session(load_config(config), out, calibration=calibration,
+                                  jobs=jobs, recording=recording)
+    return time.perf_counter() - t0, reports
+
+
+def end_to_end(base: Path, frames: int, jobs: int, repeats: int = 3) -> str:
+    session = _render(ROBOT, [("robot", frames)], base / "e2e", jobs)
+    config = session / "session.toml"
+    calib_s, _ = _reconstruct(config, base / "e2e-calib", None, jobs, recording=False)
+    calibration = base / "e2e-calib" / "calibration.parquet"
+    videos = sorted((session / "trials" / "robot").glob("*.mp4"))
+    decode, decode_seq, full, no_rec = [], [], [], []
+    for _ in range(repeats):
+        decode.append(_decode_all(videos, jobs))
+        full.append(_reconstruct(config, base / "e2e-out", calibration, jobs)[0])
+        decode_seq.append(_decode_all(videos, 1))
+        no_rec.append(_reconstruct(config, base / "e2e-out", calibration, jobs, False)[0])
+    d, ds = float(np.median(decode)), float(np.median(decode_seq))
+    f, n = float(np.median(full)), float(np.median(no_rec))
+    return "\n".join([
+        f"Robot trial, 3 cameras x {frames} frames, 1920x1080, jobs={jobs}, "
+        f"{repeats} alternating repeats, medians:",
+        "",
+        "| | s | vs decode (same workers) | vs decode (one process) |",
+        "|---|---|---|---|",
+        f"| decode only, {jobs} workers | {d:.1f} | 1.00x | {d / ds:.2f}x |",
+        f"| decode only, one process | {ds:.1f} | {ds / d:.2f}x | 1.00x |",
+        f"| reconstruct, with recording | {f:.1f} | **{f / d:.2f}x** | {f / ds:.2f}x |",
+        f"| reconstruct, --no-recording | {n:.1f} | {n / d:.2f}x | {n / ds:.2f}x |",
+        "",
+        f"(Calibration from the Lego-grid images, once per session: {calib_s:.1f} s.)"])
+
+
+def scaling(session: Path, base: Path, repeats: int = 2) -> str:
+    config = session / "session.toml"
+    calibration = base / "scale-calib" / "calibration.parquet"
+    if not calibration.exists():
+        _reconstruct(config, base / "scale-calib", None, 1, recording=False)
+    times: dict[int, list[float]] = {1: [], 2: []}
+    for _ in range(repeats):
+        for jobs in (1, 2):
+            t, reports = _reconstruct(config, base / f"scale-{jobs}", calibration, jobs)
+            bad = [r for r in reports if r.status == "error"]
+            if bad:
+                raise SystemExit(f"scaling run failed: {bad[0].trial}: {bad[0].reason}")
+            times[jobs].append(t)
+    t1, t2 = (float(np.median(times[j])) for j in (1, 2))
+    n = len(load_config(config).trials)
+    return (f"{n}-trial animal session, {repeats} alternating repeats, medians: jobs=1 "
+            f"{t1:.1f} s, jobs=2 {t2:.1f} s: **{t1 / t2:.2f}x** faster.")
+
+
+_MEMORY_SCRIPT = """
+import resource, sys
+from pathlib import Path
+from gaptrack.config import load_config
+from gaptrack.session import reconstruct_session
+reconstruct_session(load_config(sys.argv[1]), Path(sys.argv[2]),
+                    calibration=Path(sys.argv[3]), jobs=1)
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+"""
+
+
+def memory(base: Path, frames: int, jobs: int) -> str:
+    rows = []
+    for n in (frames, 4 * frames):
+        session = _render(ROBOT, [("robot", n)], base / f"mem-{n}", jobs)
+        config = session / "session.toml"
+        calib = base / f"mem-{n}-calib"
+        _reconstruct(config, calib, None, 1, recording=False)
+        out = base / f"mem-{n}-out"
+        shutil.rmtree(out, ignore_errors=True)
+        run = subprocess.run([sys.executable, "-c", _MEMORY_SCRIPT, str(config), str(out),
+                              str(calib / "calibration.parquet")],
+                             capture_output=True, text=True, check=True)
+        rows.append((n, int(run.stdout.split()[-1]) / 1024))
+    (n1, m1), (n2, m2) = rows
+    return (f"Peak resident memory of one process reconstructing a 3-camera 1920x1080 robot "
+            f"trial (jobs=1, with recording): {n1} frames {m1:.0f} MiB, {n2} frames "
+            f"{m2:.0f} MiB (**{m2 / m1:.2f}x** for {n2 // n1}x the frames).")
+
+
+def _inject_faults(session: Path, faulty: Path) -> dict[str, str]:
+    shutil.rmtree(faulty, ignore_errors=True)
+    shutil.copytree(session, faulty)
+    trials = sorted((faulty / "trials").iterdir())
+    truncated, missing, corrupt, bad_gap = (t.name for t in trials[1:5])
+    video = faulty / "trials" / truncated / "dorsal1.mp4"
+    video.write_bytes(video.read_bytes()[: video.stat().st_size // 2])
+    (faulty / "trials" / missing / "lateral.mp4").unlink()
+    (faulty / "trials" / corrupt / "dorsal2.mp4").write_bytes(
+        np.random.default_rng(0).bytes(200_000))
+    text = (faulty / "session.toml").read_text()
+    entry = f'name = "{bad_gap}"'
+    head, tail = text.split(entry, 1)
+    line_end = tail.index("gap_length_m")
+    tail = tail[:line_end] + 'gap_length_m = "0.2 m" # malformed\n' + \
+        tail[line_end:].split("\n", 1)[1]
+    (faulty / "session.toml").write_text(head + entry + tail)
+    return {truncated: "truncated video", missing: "missing camera", corrupt: "corrupt video",
+            bad_gap: "malformed gap length"}
+
+
+_KILLED_SCRIPT = """
+import sys
+from pathlib import Path
+from gaptrack.config import load_config
+from gaptrack.session import reconstruct_session
+reconstruct_session(load_config(sys.argv[1]), Path(sys.argv[2]),
+                    calibration=Path(sys.argv[3]), jobs=int(sys.argv[4]))
+"""
+
+
+def faults(session: Path, base: Path, jobs: int) -> str:
+    faulty = base / "faulty"
+    injected = _inject_faults(session, faulty)
+    config = faulty / "session.toml"
+    calibration = base / "scale-calib" / "calibration.parquet"
+    out = base / "faulty-out"
+    shutil.rmtree(out, ignore_errors=True)
+    n = len(load_config(config).trials)
+    proc = subprocess.Popen([sys.executable, "-c", _KILLED_SCRIPT, str(config), str(out),
+                             str(calibration), str(jobs)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    while proc.poll() is None and len(list(out.glob("*/manifest.json"))) < n // 2:
+        time.sleep(0.2)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done_before = {p.parent.name for p in out.glob("*/manifest.json")}
+    t0 = time.perf_counter()
+    reports = reconstruct_session(load_config(config), out, calibration=calibration,
+                                  jobs=jobs)
+    rerun_s = time.perf_counter() - t0
+    unreadable = []
+    for path in out.rglob("*.parquet"):
+        try:
+            pq.read_table(path)
+        except Exception as err:  # any failure to read is what is counted
+            unreadable.append(f"{path.name}: {err}")
+    lines = [f"{n}-trial session with injected faults, jobs={jobs}; SIGKILL after "
+             f"{len(done_before)} trials had a manifest; re-run {rerun_s:.1f} s.", "",
+             "| trial | injected | status | cause reported | stages recomputed |",
+             "|---|---|---|---|---|"]
+    for r in reports:
+        if r.trial in injected or r.status == "error":
+            lines.append(f"| {r.trial} | {injected.get(r.trial, '-')} | {r.status} | "
+                         f"{r.reason[:90]} | {', '.join(r.stages_run) or '-'} |")
+    good = [r for r in reports if r.trial not in injected]
+    finished = sum(r.status in ("ok", "rejected") for r in good)
+    recomputed = sorted(r.trial for r in reports
+                        if r.trial in done_before and r.stages_run)
+    lines += ["", f"Good trials finished: {finished} of {len(good)}. Trials finished before "
+              f"the kill and recomputed after it: {len(recomputed)} "
+              f"({', '.join(recomputed) or 'none'}). Parquet files unreadable: "
+              f"{len(unreadable)} ({'; '.join(unreadable) or 'none'})."]
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--trials", type=int, default=20)
+    parser.add_argument("--frames", type=int, default=500, help="end-to-end trial length")
+    parser.add_argument("--session-frames", type=int, default=100,
+                        help="frames per trial of the scaling session")
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=None, help="keep renders here")
+    args = parser.parse_args()
+    base = args.out or Path(tempfile.mkdtemp(prefix="gaptrack-bench-"))
+    base.mkdir(parents=True, exist_ok=True)
+    print(f"## Sessions at scale ({date.today()}, {platform.machine()}, {os.cpu_count()} cores,"
+          f" Python {platform.python_version()})\n")
+    print("### End to end vs decode\n")
+    print(end_to_end(base, args.frames, args.jobs))
+    session = _render(ANIMAL, [(f"t{k:02d}", args.session_frames) for k in range(args.trials)],
+                      base / "scale", args.jobs)
+    print("\n### --jobs scaling\n")
+    print(scaling(session, base))
+    print("\n### Memory\n")
+    print(memory(base, max(args.frames // 4, 50), args.jobs))
+    print("\n### Faults, kill -9 and resume\n")
+    print(faults(session, base, args.jobs))
+    print(f"\nRenders and outputs in {base}; peak memory of this process "
+          f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB.")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,329 @@
+"""One trial of a session as cached stages: detect -> poses -> kinematics -> recording.
+
+=========== =========================================== ====================================
+stage       key (besides the gaptrack version)          outputs
+=========== =========================================== ====================================
+detect      camera video digests, detector options      ``detections.parquet``
+poses       detect key, calibration digest, body,       ``poses.parquet``, ``body.parquet``
+            track placement, frame offsets, fps
+kinematics  poses key, gap length, ``[classify]``,      ``kinematics.parquet``,
+            body, track width and gap depth, trial      ``trial.parquet``
+            name and individual
+recording   kinematics key (or poses key)               ``recording.rrd``
+=========== =========================================== ====================================
+
+A stage whose key and outputs match the trial's manifest is skipped (its tables are read
+back when a later stage needs them); ``force`` recomputes all. Files a stage writes are
+claimed in the manifest before it starts (:mod:`gaptrack.session.cache`), so they may be
+replaced later; any other existing file of those names is refused without ``force``.
+Kinematics run only for a trial with a gap length.
+"""
+
+from __future__ import annotations
+
+import time
+import traceback
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import pandas as pd
+
+from gaptrack.calibration.calibrate import read_calibration
+from gaptrack.config import PipelineConfig, TrialEntry
+from gaptrack.errors import ConfigError, GaptrackError, InputError
+from gaptrack.geometry.camera import Camera
+from gaptrack.io.tables import (
+    BODY,
+    DETECTIONS,
+    KINEMATICS,
+    POSES,
+    TRIAL,
+    TableSchema,
+    read_table,
+    write_table,
+)
+from gaptrack.reconstruct.run import (
+    TrialResult,
+    check_inputs,
+    detect_trial,
+    detection_options,
+    estimate_poses,
+    trial_kinematics,
+)
+from gaptrack.session.cache import PENDING, Manifest, check_outputs, file_digest, stage_key
+
+VIDEO_SUFFIXES = frozenset({".mp4", ".m4v", ".avi", ".mov", ".mkv", ".webm", ".wmv", ".mpg",
+                            ".mpeg", ".mts", ".m2ts", ".flv"})
+"""File endings taken as a trial folder's camera videos."""
+
+STAGE_OUTPUTS: dict[str, tuple[str, ...]] = {
+    "detect": ("detections.parquet",),
+    "poses": ("poses.parquet", "body.parquet"),
+    "kinematics": ("kinematics.parquet", "trial.parquet"),
+    "recording": ("recording.rrd",),
+}
+_SCHEMAS: dict[str, TableSchema] = {"detections": DETECTIONS, "poses": POSES, "body": BODY,
+                                    "kinematics": KINEMATICS, "trial": TRIAL}
+
+Tick = Callable[[int], None]
+"""``tick(frames)``: that many more frames were processed."""
+
+
+@dataclass(frozen=True)
+class TrialTask:
+    """Everything a worker needs to run one trial (picklable).
+
+    Attributes
+    ----------
+    config : the session's pipeline config (cameras, track, body, ``[classify]``).
+    trial : the ``[[trial]]`` entry (name, folder, gap length, individual).
+    calibration : ``calibration.parquet`` of the session.
+    out : the trial's output folder (``OUT/<trial>``).
+    force : recompute every stage and overwrite any existing file.
+    recording : also write ``recording.rrd``.
+    jobs : worker processes for detection within the trial.
+    """
+
+    config: PipelineConfig
+    trial: TrialEntry
+    calibration: Path
+    out: Path
+    force: bool = False
+    recording: bool = True
+    jobs: int = 1
+
+
+@dataclass(frozen=True)
+class TrialReport:
+    """How one trial went.
+
+    Attributes
+    ----------
+    trial : trial name.
+    status : ``ok``, ``rejected`` (by the trial classification) or ``error``.
+    reason : why it was rejected or failed (one line; ``""`` if ok).
+    outcome : ``traversed`` or ``fell`` for an accepted trial with a gap, else ``""``.
+    stages_run, stages_cached : stages computed in this run and stages found up to date.
+    seconds : wall time of the trial.
+    n_frames : trial frames reconstructed (0 if the poses were not reached).
+    warnings : what the trial could not do fully.
+    traceback : for an internal error, the traceback (it goes to the run log only).
+    """
+
+    trial: str
+    status: str
+    reason: str
+    outcome: str
+    stages_run: tuple[str, ...]
+    stages_cached: tuple[str, ...]
+    seconds: float
+    n_frames: int
+    warnings: tuple[str, ...]
+    traceback: str = ""
+
+
+def has_gap(trial: TrialEntry) -> bool:
+    """The trial has a gap length (finite or a cliff), so kinematics are computed."""
+    return trial.gap_length_m == trial.gap_length_m
+
+
+def trial_outputs(trial: TrialEntry, *, recording: bool) -> list[str]:
+    """The files the stages of ``trial`` write into its output folder."""
+    stages = ["detect", "poses"] + ["kinematics"] * has_gap(trial) + ["recording"] * recording
+    return [name for stage in stages for name in STAGE_OUTPUTS[stage]]
+
+
+def find_videos(folder: Path, cameras: Sequence[str]) -> tuple[dict[str, Path], list[str]]:
+    """The video of every camera in a trial folder (``<camera>.<video suffix>``).
+
+    Returns
+    -------
+    videos : camera -> video file.
+    warnings : videos in the folder that belong to no configured camera.
+
+    Raises
+    ------
+    InputError
+        If the folder is missing, holds no videos, or a camera has none or several.
+    """
+    if not folder.is_dir():
+        raise InputError("no such trial folder", path=folder)
+    try:
+        files = sorted(p for p in folder.iterdir() if p.is_file())
+    except OSError as err:
+        raise InputError(f"cannot list the trial folder: {err.strerror}", path=folder) from err
+    found: dict[str, list[Path]] = {}
+    for path in files:
+        if not path.name.startswith(".") and path.suffix.lower() in VIDEO_SUFFIXES:
+            found.setdefault(path.stem, []).append(path)
+    if not found:
+        raise InputError(f"no videos in {folder}",
+                         hint="put one video per camera there, named after the camera")
+    several = {c: found[c] for c in cameras if len(found.get(c, [])) > 1}
+    if several:
+        raise InputError("several videos of camera(s) " + "; ".join(
+            f"{c}: {', '.join(p.name for p in paths)}" for c, paths in several.items()),
+            path=folder, hint="keep one video per camera in the trial folder")
+    missing = [c for c in cameras if c not in found]
+    if missing:
+        raise InputError(f"no video of camera(s) {', '.join(missing)} in {folder}",
+                         hint="name each video after its camera, e.g. dorsal1.mp4")
+    extra = sorted(set(found) - set(cameras))
+    warnings = [f"{folder}: video(s) of no configured camera ignored: "
+                + ", ".join(p.name for c in extra for p in found[c])] if extra else []
+    return {c: found[c][0] for c in cameras}, warnings
+
+
+def write_trial(result: TrialResult, folder: Path, *, force: bool) -> None:
+    """Write a trial's detections, poses and body (and kinematics, trial) atomically."""
+    write_table(result.detections, folder / "detections.parquet", DETECTIONS, force=force)
+    write_table(result.poses, folder / "poses.parquet", POSES, force=force)
+    write_table(result.body, folder / "body.parquet", BODY, force=force)
+    if result.kinematics is not None:
+        write_table(result.kinematics, folder / "kinematics.parquet", KINEMATICS, force=force)
+    if result.trial is not None:
+        write_table(result.trial, folder / "trial.parquet", TRIAL, force=force)
+
+
+class _TrialRun:
+    """The state of one trial's run: manifest, tables at hand, stages done, warnings."""
+
+    def __init__(self, task: TrialTask, tick: Tick | None):
+        self.task = task
+        self.tick = tick
+        self.manifest = Manifest.read(task.out)
+        self.tables: dict[str, pd.DataFrame] = {}
+        self.run: list[str] = []
+        self.cached: list[str] = []
+        self.warnings: list[str] = []
+        self.frames_reported = 0
+
+    def table(self, name: str) -> pd.DataFrame:
+        """A table of this trial: computed in this run, else read from its file."""
+        if name not in self.tables:
+            self.tables[name] = read_table(self.task.out / f"{name}.parquet", _SCHEMAS[name])
+        return self.tables[name]
+
+    def write(self, name: str, df: pd.DataFrame) -> None:
+        write_table(df, self.task.out / f"{name}.parquet", _SCHEMAS[name], force=True)
+        self.tables[name] = df
+
+    def stage(self, name: str, key: str, compute: Callable[[], list[str]]) -> None:
+        """Run ``compute`` (writes the stage's outputs, returns warnings) unless cached."""
+        if not self.task.force and self.manifest.up_to_date(name, key):
+            self.cached.append(name)
+            self.warnings += self.manifest.warnings(name)
+            return
+        self.manifest.record(name, PENDING, STAGE_OUTPUTS[name])
+        warnings = compute()
+        self.manifest.record(name, key, STAGE_OUTPUTS[name], warnings)
+        self.run.append(name)
+        self.warnings += warnings
+
+    def progress(self, done: int, _total: int) -> None:
+        if self.tick is not None and done > self.frames_reported:
+            self.tick(done - self.frames_reported)
+            self.frames_reported = done
+
+    def execute(self) -> None:
+        task, config, trial = self.task, self.task.config, self.task.trial
+        if trial.problem:
+            raise ConfigError(trial.problem)
+        check_outputs(task.out, trial_outputs(trial, recording=task.recording),
+                      force=task.force)
+        videos, warnings = find_videos(trial.folder, config.cameras)
+        cameras = read_calibration(task.calibration)
+        by_camera, input_warnings = check_inputs(list(videos.values()), cameras, config)
+        self.warnings += warnings + input_warnings
+        task.out.mkdir(parents=True, exist_ok=True)
+
+        detect_key = stage_key("detect", {c: file_digest(v) for c, v in by_camera.items()},
+                               detection_options(config))
+        self.stage("detect", detect_key, lambda: self._detect(by_camera))
+        key = stage_key("poses", detect_key, file_digest(task.calibration), config.body,
+                        {"origin_m": config.track.origin, "yaw": config.track.yaw},
+                        config.frame_offsets, config.fps)
+        self.stage("poses", key, lambda: self._poses(by_camera, cameras))
+        if has_gap(trial):
+            key = stage_key("kinematics", key, trial.gap_length_m, config.classify,
+                            config.body, config.track.width_m, config.track.gap_depth_m,
+                            trial.name, trial.individual)
+            self.stage("kinematics", key, self._kinematics)
+        else:
+            self.warnings.append("no gap length: kinematics and outcome skipped")
+        if task.recording:
+            self.stage("recording", stage_key("recording", key),
+                       lambda: self._recording(by_camera, cameras))
+
+    def _detect(self, by_camera: Mapping[str, Path]) -> list[str]:
+        self.write("detections", detect_trial(by_camera, self.task.config, jobs=self.task.jobs,
+                                              progress=self.progress))
+        return []
+
+    def _poses(self, by_camera: Mapping[str, Path], cameras: Sequence[Camera]) -> list[str]:
+        poses, body, warnings = estimate_poses(self.table("detections"), by_camera, cameras,
+                                               self.task.config)
+        self.write("poses", poses)
+        self.write("body", body)
+        return warnings
+
+    def _kinematics(self) -> list[str]:
+        trial = self.task.trial
+        kin, table = trial_kinematics(self.table("body"), self.task.config,
+                                      gap_length_m=trial.gap_length_m, trial_name=trial.name,
+                                      individual=trial.individual)
+        self.write("kinematics", kin)
+        self.write("trial", table)
+        return []
+
+    def _recording(self, by_camera: Mapping[str, Path], cameras: Sequence[Camera]) -> list[str]:
+        from gaptrack.viz import write_recording
+
+        trial = self.task.trial
+        gap = has_gap(trial)
+        result = TrialResult(self.table("detections"), self.table("poses"), self.table("body"),
+                             kinematics=self.table("kinematics") if gap else None,
+                             trial=self.table("trial") if gap else None)
+        write_recording(self.task.out / "recording.rrd", cameras=cameras,
+                        config=self.task.config, videos=by_camera, result=result,
+                        trial_name=trial.name, gap_length_m=trial.gap_length_m if gap else None)
+        return []
+
+    def report(self, start: float, *, error: str = "", trace: str = "") -> TrialReport:
+        status, reason, outcome, n_frames = "error", error, "", 0
+        if not error:
+            status = "ok"
+            n_frames = len(self.table("body"))
+            if has_gap(self.task.trial):
+                row = self.table("trial").iloc[0]
+                if row.status == "ok":
+                    outcome = str(row.outcome)
+                else:
+                    status, reason = "rejected", str(row.reason)
+        return TrialReport(self.task.trial.name, status, reason, outcome, tuple(self.run),
+                           tuple(self.cached), time.perf_counter() - start, n_frames,
+                           tuple(self.warnings), trace)
+
+
+def run_trial(task: TrialTask, tick: Tick | None = None) -> TrialReport:
+    """Run the stages of one trial that are not up to date (see the module docstring).
+
+    Never raises for a problem of the trial: a :class:`GaptrackError` becomes status
+    ``error`` with its one-line message, any other exception ``internal error: ...`` with
+    the traceback in :attr:`TrialReport.traceback`.
+    """
+    start = time.perf_counter()
+    run = _TrialRun(task, tick)
+    try:
+        run.execute()
+        return run.report(start)
+    except GaptrackError as err:
+        return run.report(start, error=_one_line(str(err)))
+    except Exception as err:
+        return run.report(start, error=_one_line(f"internal error: {type(err).__name__}: {err}"),
+                          trace=traceback.format_exc())
+
+
+def _one_line(text: str) -> str:
+    return " ".join(text.split())
