@@ -15,6 +15,7 @@ from __future__ import annotations
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import cv2
@@ -113,8 +114,25 @@ def read_image(path: str | Path) -> NDArray:
 
 
 def probe(path: str | Path) -> MediaInfo:
-    """Frame count, rate and size of an image or video, checking that it can be read."""
+    """Frame count, rate and size of an image or video, checking that it can be read.
+
+    Results are remembered per file content version (path, size, modification time), as
+    a trial's stages ask about the same videos several times.
+    """
     path = Path(path)
+    try:
+        stat = path.stat()
+    except OSError:
+        return _probe(path)  # raises the missing-file error
+    return _probe_version(path, stat.st_size, stat.st_mtime_ns)
+
+
+@lru_cache(maxsize=256)
+def _probe_version(path: Path, size: int, mtime_ns: int) -> MediaInfo:
+    return _probe(path)
+
+
+def _probe(path: Path) -> MediaInfo:
     if is_image(path):
         image = read_image(path)
         return MediaInfo(path, 1, float("nan"), image.shape[1], image.shape[0], False)

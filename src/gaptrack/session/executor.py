@@ -52,14 +52,26 @@ def _jobs(jobs: int | None) -> int:
     return jobs
 
 
-class _QueueTick:
-    """A picklable ``tick`` that sends ``(label, frames)`` through a Manager queue."""
+_queue: Any = None  # a worker process's progress queue (set by _init_worker)
 
-    def __init__(self, queue: Any, label: str):
-        self.queue, self.label = queue, label
+
+def _init_worker(queue: Any) -> None:
+    """Worker set-up: the progress queue, and one OpenCV thread (the pool uses the cores)."""
+    global _queue
+    _queue = queue
+    import cv2
+
+    cv2.setNumThreads(1)
+
+
+class _QueueTick:
+    """A picklable ``tick`` that sends ``(label, frames)`` through the worker's queue."""
+
+    def __init__(self, label: str):
+        self.label = label
 
     def __call__(self, frames: int) -> None:
-        self.queue.put((self.label, frames))
+        _queue.put((self.label, frames))
 
 
 class _Display:
@@ -139,9 +151,10 @@ def _run_pool(fn, tasks, workers: int, display: _Display,
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn")
-    with ctx.Manager() as manager, ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-        queue = manager.Queue()
-        futures: dict[Future, Any] = {pool.submit(fn, t, _QueueTick(queue, label(t))): t
+    queue = ctx.Queue()
+    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
+                             initargs=(queue,)) as pool:
+        futures: dict[Future, Any] = {pool.submit(fn, t, _QueueTick(label(t))): t
                                       for t in tasks}
         pending = set(futures)
         while pending:

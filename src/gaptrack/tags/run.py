@@ -14,6 +14,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pandas as pd
 
@@ -70,7 +71,17 @@ def camera_name(path: str | Path) -> str:
     return Path(path).stem
 
 
-def _detect_file(path: str, options: DetectOptions, queue=None) -> dict[str, np.ndarray]:
+_queue = None  # a worker process's progress queue (set by _init_worker)
+
+
+def _init_worker(queue) -> None:
+    """Worker set-up: the progress queue, and one OpenCV thread (the pool uses the cores)."""
+    global _queue
+    _queue = queue
+    cv2.setNumThreads(1)
+
+
+def _detect_file(path: str, options: DetectOptions) -> dict[str, np.ndarray]:
     """Detect every frame of one file; returns column arrays (no pandas in the loop).
 
     Frames keep the indices :func:`iter_frames` gives them (a video's timestamps), so
@@ -95,10 +106,10 @@ def _detect_file(path: str, options: DetectOptions, queue=None) -> dict[str, np.
             hamming.append(det.hamming)
             quality.append(det.quality)
         done += 1
-        if queue is not None and done % _REPORT_EVERY == 0:
-            queue.put(_REPORT_EVERY)
-    if queue is not None and done % _REPORT_EVERY:
-        queue.put(done % _REPORT_EVERY)
+        if _queue is not None and done % _REPORT_EVERY == 0:
+            _queue.put(_REPORT_EVERY)
+    if _queue is not None and done % _REPORT_EVERY:
+        _queue.put(done % _REPORT_EVERY)
     return {"frame": np.asarray(frames, dtype=np.int64), "tag_id": np.asarray(ids, dtype=np.int64),
             "corners": np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2),
             "hamming": np.asarray(hamming, dtype=np.int64),
@@ -167,9 +178,10 @@ def detect_files(paths: Sequence[str | Path], options: DetectOptions | None = No
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
-        with ctx.Manager() as manager, ProcessPoolExecutor(jobs, mp_context=ctx) as pool:
-            queue = manager.Queue()
-            futures = {pool.submit(_detect_file, p, options, queue): p for p in paths}
+        queue = ctx.Queue()
+        with ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_init_worker,
+                                 initargs=(queue,)) as pool:
+            futures = {pool.submit(_detect_file, p, options): p for p in paths}
             pending = set(futures)
             while pending:
                 finished, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
