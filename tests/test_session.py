@@ -321,15 +321,23 @@ def test_internal_errors_stay_in_their_trial(studio, reference, tmp_path, monkey
     assert "Traceback" not in pd.read_parquet(out / "session.parquet").to_string()
 
 
-def test_dask_cluster_matches_local_run(studio, reference, tmp_path):
+def test_dask_cluster_from_the_cli_matches_local_run(studio, reference, tmp_path):
+    """``gaptrack reconstruct --scheduler ADDRESS`` on a LocalCluster of two worker
+    processes gives the tables of the local run."""
     distributed = pytest.importorskip("distributed")
+    from typer.testing import CliRunner
+
+    from gaptrack.cli import app
+
     out = tmp_path / "dask"
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                  dashboard_address=None) as cluster, \
-            distributed.Client(cluster) as client:
-        reports = reconstruct_session(load_config(studio / "session.toml"), out, jobs=2,
-                                      scheduler=client, recording=False)
-    assert all(r.stages_run == ALL for r in reports)
+                                  dashboard_address=None) as cluster:
+        result = CliRunner().invoke(app, [
+            "reconstruct", "--config", str(studio / "session.toml"), "-o", str(out),
+            "--calibration", str(reference[0] / "calibration.parquet"),
+            "--scheduler", cluster.scheduler_address, "--jobs", "2", "--no-recording"])
+    assert result.exit_code == 0, result.output
+    assert (pd.read_parquet(out / "session.parquet").stages_run == ",".join(ALL)).all()
     _assert_same_tables(out, reference[0])
 
 
