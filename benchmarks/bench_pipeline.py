@@ -247,21 +247,29 @@ def main() -> None:
                         help="frames per trial of the scaling session")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--out", type=Path, default=None, help="keep renders here")
+    parser.add_argument("--sections", default="e2e,scaling,memory,faults",
+                        help="comma-separated subset of e2e, scaling, memory, faults")
     args = parser.parse_args()
+    sections = set(args.sections.split(","))
     base = args.out or Path(tempfile.mkdtemp(prefix="gaptrack-bench-"))
     base.mkdir(parents=True, exist_ok=True)
     print(f"## Sessions at scale ({date.today()}, {platform.machine()}, {os.cpu_count()} cores,"
           f" Python {platform.python_version()})\n")
-    print("### End to end vs decode\n")
-    print(end_to_end(base, args.frames, args.jobs))
-    session = _render(ANIMAL, [(f"t{k:02d}", args.session_frames) for k in range(args.trials)],
-                      base / "scale", args.jobs)
-    print("\n### --jobs scaling\n")
-    print(scaling(session, base))
-    print("\n### Memory\n")
-    print(memory(base, max(args.frames // 4, 50), args.jobs))
-    print("\n### Faults, kill -9 and resume\n")
-    print(faults(session, base, args.jobs))
+    if "e2e" in sections:
+        print("### End to end vs decode\n")
+        print(end_to_end(base, args.frames, args.jobs))
+    if sections & {"scaling", "faults"}:
+        session = _render(ANIMAL, [(f"t{k:02d}", args.session_frames)
+                                   for k in range(args.trials)], base / "scale", args.jobs)
+    if "scaling" in sections:
+        print("\n### --jobs scaling\n")
+        print(scaling(session, base))
+    if "memory" in sections:
+        print("\n### Memory\n")
+        print(memory(base, max(args.frames // 4, 50), args.jobs))
+    if "faults" in sections:
+        print("\n### Faults, kill -9 and resume\n")
+        print(faults(session, base, args.jobs))
     print(f"\nRenders and outputs in {base}; peak memory of this process "
           f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB.")
 

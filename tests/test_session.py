@@ -382,3 +382,17 @@ def test_digests_keys_and_tolerant_manifests(tmp_path):
     assert not Manifest.read(tmp_path).up_to_date("detect", "other")
     path.unlink()
     assert not Manifest.read(tmp_path).up_to_date("detect", "k")
+
+
+def test_jobqueue_cluster_takes_the_config_table():
+    """``--scheduler slurm`` builds a SLURMCluster from ``[cluster]`` (its job script shows
+    the options; nothing is submitted, as no SLURM is needed to write the script)."""
+    pytest.importorskip("dask_jobqueue")
+    from gaptrack.session.executor import _jobqueue_cluster
+
+    with _jobqueue_cluster("slurm", {"queue": "gaps", "cores": 1, "memory": "2GB",
+                                     "walltime": "01:30:00"}) as cluster:
+        script = cluster.job_script()
+    assert "#SBATCH -p gaps" in script and "#SBATCH -t 01:30:00" in script
+    with pytest.raises(ConfigError, match="cannot start the pbs cluster"):
+        _jobqueue_cluster("pbs", {"cores": 1, "memory": "2GB", "no_such_option": 3})

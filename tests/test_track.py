@@ -64,7 +64,33 @@ def test_windows_of_several_tags_match_full_frame_detection():
             np.testing.assert_allclose(b.corners, a.corners, atol=0.01)
 
 
+def test_empty_stretches_are_searched_sparsely_with_full_frame_results(trial_frames,
+                                                                     monkeypatch):
+    """Blank frames before, between and after the tag: every frame's result equals
+    full-frame detection, but many blank frames are never searched."""
+    import importlib
+
+    module = importlib.import_module("gaptrack.tags.track")
+    blank = np.full_like(trial_frames[0], 128)
+    frames = [blank] * 20 + trial_frames[:5] + [blank] * 12 + trial_frames[5:12] + [blank] * 10
+    full = [detect(f) for f in frames]
+    searches = []
+    real = module._detect_grey
+    monkeypatch.setattr(module, "_detect_grey", lambda *a: searches.append(1) or real(*a))
+    out = list(track(frames, empty_every=4))
+    assert [[d.tag_id for d in ds] for ds in out] == [[d.tag_id for d in ds] for ds in full]
+    for a, b in zip(full, out, strict=True):
+        for da, db in zip(a, b, strict=True):
+            np.testing.assert_allclose(db.corners, da.corners, atol=0.01)
+    # full searches: the first 4 frames of each blank stretch, then every 4th frame; the
+    # search that finds the tag again plus the 3 frames skipped before it; the 2 frames
+    # skipped at the end. Stretches 20, 12, 10: 4+4+1+3, 4+2+1+3 and 4+1+2; tag frames
+    # between are tracked
+    assert len(searches) == 12 + 10 + 7
+
+
 @pytest.mark.parametrize("kwargs", [{"redetect_every": 0}, {"redetect_every": 2.5},
+                                    {"empty_every": 0},
                                     {"window_scale": 0.0}, {"min_side_px": -1}])
 def test_bad_options_raise_before_reading(kwargs):
     with pytest.raises(ConfigError):

@@ -8,6 +8,10 @@ from there: no thresholding or contour search. A tag whose predicted quad does n
 converge or does not decode to a tag (occlusion, a sudden jump) is searched for in a
 square window around its predicted centre, of half-side ``window_scale`` times the
 tag's last side plus the distance it moved last frame; overlapping windows are merged.
+After ``empty_every`` consecutive frames without a tag, only every ``empty_every``-th frame
+is searched, and the frames skipped before a search that finds a tag are searched then
+(results lag the input by up to ``empty_every - 1`` frames): much of a trial video shows
+no animal.
 
 The window search is the full-frame detector's candidate search applied to each crop,
 with the noise level and threshold offset of the last full-frame search; the candidates
@@ -53,6 +57,7 @@ def track(
     *,
     codebook: Codebook | str = "master",
     redetect_every: int = 25,
+    empty_every: int = 5,
     window_scale: float = 1.5,
     threshold: float | None = None,
     min_side_px: float = 10.0,
@@ -71,6 +76,14 @@ def track(
     redetect_every : int
         A full-frame detection runs on frames ``0, N, 2N, ...`` (and whenever a tracked
         tag is lost), so tags entering the view are picked up within ``N`` frames.
+    empty_every : int
+        Once ``K`` consecutive frames searched in full showed no tag (before the animal
+        enters the view, after it left), only every ``K``-th frame is searched until a tag
+        is found; the frames skipped before that search are then searched too, so every
+        frame's result is still the full-frame detector's. Only a tag that appears in an
+        empty stretch for fewer than ``K`` frames between two searches can be missed (a
+        tag flickering in and out, e.g. behind a leg, never starts an empty stretch). The
+        results then lag the input by up to ``K - 1`` frames (held in memory).
     window_scale : float
         Half-side of a search window in units of the tag's last side (plus its last
         frame-to-frame displacement and a fixed margin).
@@ -91,28 +104,41 @@ def track(
     """
     if int(redetect_every) != redetect_every or redetect_every < 1:
         raise ConfigError(f"redetect_every must be a positive integer, got {redetect_every}")
+    if int(empty_every) != empty_every or empty_every < 1:
+        raise ConfigError(f"empty_every must be a positive integer, got {empty_every}")
     if not window_scale > 0:
         raise ConfigError(f"window_scale must be positive, got {window_scale}")
     book = _check_options(codebook, threshold, min_side_px, max_errors)
     options = (book, threshold, float(min_side_px), max_errors, refine)
-    return _track(iter(frames), int(redetect_every), float(window_scale), options)
+    return _track(iter(frames), int(redetect_every), int(empty_every), float(window_scale),
+                  options)
 
 
 def _track(
-    frames: Iterator[NDArray], every: int, window_scale: float, options: tuple
+    frames: Iterator[NDArray], every: int, empty_every: int, window_scale: float,
+    options: tuple
 ) -> Iterator[list[Detection]]:
     align = max(_search_scale(options[2]), 1)
     last: dict[int, Detection] = {}  # tracked tags: their detection in the last frame
     steps: dict[int, NDArray[np.float64]] = {}  # their last frame-to-frame displacement
     levels: _Levels | None = None
     since = 0
+    skipped: list[NDArray] = []  # frames of an empty stretch not searched yet
+    empty_run = 0  # consecutive frames searched in full that showed no tag
     for frame in frames:
+        if not last and empty_run >= empty_every and len(skipped) < empty_every - 1:
+            skipped.append(frame)
+            continue
         found: list[Detection] | None = None
         if levels is not None and since < every and last:
             found = _follow(frame, last, steps, window_scale, align, options, levels)
         if found is None:
             found, levels = _detect_grey(to_grey(frame), *options)
             since = 0
+        # a tag appeared: the skipped frames may show it already
+        yield from ([_detect_grey(to_grey(f), *options)[0] if found else [] for f in skipped])
+        skipped.clear()
+        empty_run = 0 if found else empty_run + 1
         since += 1
         steps = {d.tag_id: d.centre - last[d.tag_id].centre if d.tag_id in last
                  else np.zeros(2) for d in found}
@@ -120,6 +146,8 @@ def _track(
         if len(last) < len(found):
             last = {}  # an ID seen twice: which copy is which is unknown, search full frames
         yield found
+    for frame in skipped:  # the sequence ended in an empty stretch
+        yield _detect_grey(to_grey(frame), *options)[0]
 
 
 def _follow(
