@@ -24,6 +24,7 @@ Prints a Markdown report (paste it into docs/benchmarks.md).
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
 import resource
@@ -114,13 +115,39 @@ def end_to_end(base: Path, frames: int, jobs: int, repeats: int = 3) -> str:
         f"(Calibration from the Lego-grid images, once per session: {calib_s:.1f} s.)"])
 
 
+def _spin(n: int) -> int:
+    total = 0
+    for i in range(n):
+        total += i * i
+    return total
+
+
+def machine_ceiling(repeats: int = 3) -> float:
+    """Speed-up of two processes over one on fixed pure-Python work: what the machine's
+    two cores give at best (shared hosts may map them onto one physical core)."""
+    ratios = []
+    with ProcessPoolExecutor(2) as pool:
+        list(pool.map(_spin, [10, 10]))  # start the workers
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            _spin(5_000_000)
+            _spin(5_000_000)
+            serial = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            list(pool.map(_spin, [5_000_000] * 2))
+            ratios.append(serial / (time.perf_counter() - t0))
+    return float(np.median(ratios))
+
+
 def scaling(session: Path, base: Path, repeats: int = 2) -> str:
     config = session / "session.toml"
     calibration = base / "scale-calib" / "calibration.parquet"
     if not calibration.exists():
         _reconstruct(config, base / "scale-calib", None, 1, recording=False)
     times: dict[int, list[float]] = {1: [], 2: []}
+    ceilings = []
     for _ in range(repeats):
+        ceilings.append(machine_ceiling())
         for jobs in (1, 2):
             t, reports = _reconstruct(config, base / f"scale-{jobs}", calibration, jobs)
             bad = [r for r in reports if r.status == "error"]
@@ -130,7 +157,9 @@ def scaling(session: Path, base: Path, repeats: int = 2) -> str:
     t1, t2 = (float(np.median(times[j])) for j in (1, 2))
     n = len(load_config(config).trials)
     return (f"{n}-trial animal session, {repeats} alternating repeats, medians: jobs=1 "
-            f"{t1:.1f} s, jobs=2 {t2:.1f} s: **{t1 / t2:.2f}x** faster.")
+            f"{t1:.1f} s, jobs=2 {t2:.1f} s: **{t1 / t2:.2f}x** faster. Machine ceiling "
+            f"in the same run (pure-Python work, 2 processes vs 1): "
+            f"{float(np.median(ceilings)):.2f}x.")
 
 
 _MEMORY_SCRIPT = """
@@ -194,6 +223,16 @@ reconstruct_session(load_config(sys.argv[1]), Path(sys.argv[2]),
 """
 
 
+def _keyed_stages(manifest: Path) -> tuple[str, ...]:
+    """Stages a trial's manifest records as complete (pending ones have an empty key)."""
+    try:
+        stages = json.loads(manifest.read_text())["stages"]
+    except (OSError, ValueError, KeyError):
+        return ()
+    return tuple(name for name in ("detect", "poses", "kinematics", "recording")
+                 if stages.get(name, {}).get("key"))
+
+
 def faults(session: Path, base: Path, jobs: int) -> str:
     faulty = base / "faulty"
     injected = _inject_faults(session, faulty)
@@ -205,11 +244,14 @@ def faults(session: Path, base: Path, jobs: int) -> str:
     proc = subprocess.Popen([sys.executable, "-c", _KILLED_SCRIPT, str(config), str(out),
                              str(calibration), str(jobs)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    while proc.poll() is None and len(list(out.glob("*/manifest.json"))) < n // 2:
-        time.sleep(0.2)
+    while proc.poll() is None and sum("recording" in _keyed_stages(m)
+                                      for m in out.glob("*/manifest.json")) < n // 2 - 2:
+        time.sleep(0.1)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    done_before = {p.parent.name for p in out.glob("*/manifest.json")}
+    keyed = {p.parent.name: _keyed_stages(p) for p in out.glob("*/manifest.json")}
+    finished = {t for t, stages in keyed.items() if "recording" in stages}
+    partial = {t: stages for t, stages in keyed.items() if t not in finished}
     t0 = time.perf_counter()
     reports = reconstruct_session(load_config(config), out, calibration=calibration,
                                   jobs=jobs)
@@ -220,8 +262,11 @@ def faults(session: Path, base: Path, jobs: int) -> str:
             pq.read_table(path)
         except Exception as err:  # any failure to read is what is counted
             unreadable.append(f"{path.name}: {err}")
-    lines = [f"{n}-trial session with injected faults, jobs={jobs}; SIGKILL after "
-             f"{len(done_before)} trials had a manifest; re-run {rerun_s:.1f} s.", "",
+    lines = [f"{n}-trial session with injected faults, jobs={jobs}; SIGKILL once "
+             f"{len(keyed)} trials had started: {len(finished)} finished, "
+             f"{len(partial)} part-way (" + ", ".join(
+                 f"{t}: {'+'.join(st) or 'no stage'} done" for t, st in sorted(partial.items()))
+             + f"); re-run {rerun_s:.1f} s.", "",
              "| trial | injected | status | cause reported | stages recomputed |",
              "|---|---|---|---|---|"]
     for r in reports:
@@ -229,13 +274,15 @@ def faults(session: Path, base: Path, jobs: int) -> str:
             lines.append(f"| {r.trial} | {injected.get(r.trial, '-')} | {r.status} | "
                          f"{r.reason[:90]} | {', '.join(r.stages_run) or '-'} |")
     good = [r for r in reports if r.trial not in injected]
-    finished = sum(r.status in ("ok", "rejected") for r in good)
-    recomputed = sorted(r.trial for r in reports
-                        if r.trial in done_before and r.stages_run)
-    lines += ["", f"Good trials finished: {finished} of {len(good)}. Trials finished before "
+    n_ok = sum(r.status in ("ok", "rejected") for r in good)
+    recomputed = sorted(r.trial for r in reports if r.trial in finished and r.stages_run)
+    resumed = "; ".join(f"{r.trial} re-ran {'+'.join(r.stages_run)}" for r in reports
+                        if r.trial in partial)
+    lines += ["", f"Good trials finished: {n_ok} of {len(good)}. Trials finished before "
               f"the kill and recomputed after it: {len(recomputed)} "
-              f"({', '.join(recomputed) or 'none'}). Parquet files unreadable: "
-              f"{len(unreadable)} ({'; '.join(unreadable) or 'none'})."]
+              f"({', '.join(recomputed) or 'none'}); part-way trials: {resumed or 'none'}. "
+              f"Parquet files unreadable: {len(unreadable)} "
+              f"({'; '.join(unreadable) or 'none'})."]
     return "\n".join(lines)
 
 

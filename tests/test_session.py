@@ -251,6 +251,43 @@ def test_resume_after_sigkill(studio, tmp_path):
             pq.read_table(path)
 
 
+def test_sigkill_of_a_parallel_run_stops_its_workers(studio, reference, tmp_path):
+    """After a kill -9 of a ``jobs=2`` run, nothing writes into the output folder any more
+    (workers die with their parent), and the re-run completes the session."""
+    out = tmp_path / "killed2"
+    script = textwrap.dedent(f"""
+        from pathlib import Path
+        from gaptrack.config import load_config
+        from gaptrack.session import reconstruct_session
+        if __name__ == "__main__":
+            reconstruct_session(load_config({str(studio / "session.toml")!r}), Path({str(out)!r}),
+                                calibration=Path({str(reference[0] / "calibration.parquet")!r}),
+                                jobs=2, recording=False)
+        """)
+    path = tmp_path / "run.py"
+    path.write_text(script)
+    proc = subprocess.Popen([sys.executable, str(path)])
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None and not any(
+                Manifest.read(out / t).stages.get("detect", {}).get("key") for t in TRIALS):
+            time.sleep(0.02)
+        assert proc.poll() is None, "the run ended before it could be killed"
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait()
+    def state():
+        return {p: p.stat().st_mtime_ns for p in out.rglob("*")}
+    before = state()
+    time.sleep(4.0)  # a trial of this session takes about a second
+    assert state() == before
+    reports = reconstruct_session(load_config(studio / "session.toml"), out, jobs=1,
+                                  calibration=reference[0] / "calibration.parquet",
+                                  recording=False)
+    assert all(r.status != "error" for r in reports)
+    _assert_same_tables(out, reference[0])
+
+
 def test_parallel_trials_match_serial(studio, reference, tmp_path):
     out = tmp_path / "parallel"
     seen = []

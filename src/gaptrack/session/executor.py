@@ -21,6 +21,7 @@ from contextlib import ExitStack
 from typing import Any, TypeVar
 
 from gaptrack.errors import ConfigError
+from gaptrack.workers import setup_worker
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -55,13 +56,11 @@ def _jobs(jobs: int | None) -> int:
 _queue: Any = None  # a worker process's progress queue (set by _init_worker)
 
 
-def _init_worker(queue: Any) -> None:
-    """Worker set-up: the progress queue, and one OpenCV thread (the pool uses the cores)."""
+def _init_worker(queue: Any, parent_pid: int) -> None:
+    """Worker set-up: the progress queue (and :func:`gaptrack.workers.setup_worker`)."""
     global _queue
     _queue = queue
-    import cv2
-
-    cv2.setNumThreads(1)
+    setup_worker(parent_pid)
 
 
 class _QueueTick:
@@ -153,7 +152,7 @@ def _run_pool(fn, tasks, workers: int, display: _Display,
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
     with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
-                             initargs=(queue,)) as pool:
+                             initargs=(queue, os.getpid())) as pool:
         futures: dict[Future, Any] = {pool.submit(fn, t, _QueueTick(label(t))): t
                                       for t in tasks}
         pending = set(futures)

@@ -14,7 +14,6 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pandas as pd
 
@@ -24,6 +23,7 @@ from gaptrack.io.tables import DETECTIONS
 from gaptrack.tags.codebook import Codebook
 from gaptrack.tags.detect import detect
 from gaptrack.tags.track import track
+from gaptrack.workers import setup_worker
 
 Progress = Callable[[int, int], None]
 """``progress(frames_done, frames_total)`` across all inputs."""
@@ -74,11 +74,11 @@ def camera_name(path: str | Path) -> str:
 _queue = None  # a worker process's progress queue (set by _init_worker)
 
 
-def _init_worker(queue) -> None:
-    """Worker set-up: the progress queue, and one OpenCV thread (the pool uses the cores)."""
+def _init_worker(queue, parent_pid: int) -> None:
+    """Worker set-up: the progress queue (and :func:`gaptrack.workers.setup_worker`)."""
     global _queue
     _queue = queue
-    cv2.setNumThreads(1)
+    setup_worker(parent_pid)
 
 
 def _detect_file(path: str, options: DetectOptions) -> dict[str, np.ndarray]:
@@ -180,7 +180,7 @@ def detect_files(paths: Sequence[str | Path], options: DetectOptions | None = No
         ctx = mp.get_context("spawn")
         queue = ctx.Queue()
         with ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_init_worker,
-                                 initargs=(queue,)) as pool:
+                                 initargs=(queue, os.getpid())) as pool:
             futures = {pool.submit(_detect_file, p, options): p for p in paths}
             pending = set(futures)
             while pending:
