@@ -247,6 +247,7 @@ def faults(session: Path, base: Path, jobs: int) -> str:
     while proc.poll() is None and sum("recording" in _keyed_stages(m)
                                       for m in out.glob("*/manifest.json")) < n // 2 - 2:
         time.sleep(0.1)
+    time.sleep(0.8)  # into the next trials (about 2 s each on 2 workers)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     keyed = {p.parent.name: _keyed_stages(p) for p in out.glob("*/manifest.json")}

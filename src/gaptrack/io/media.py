@@ -155,7 +155,9 @@ def _probe(path: Path) -> MediaInfo:
 def _open_video(path: Path) -> cv2.VideoCapture:
     if not path.is_file():
         raise InputError("no such file", path=path)
-    capture = cv2.VideoCapture(str(path))
+    # one decoding thread: the same speed for one video (frame threading only adds
+    # latency here) at a third less CPU time, and files are decoded in parallel anyway
+    capture = cv2.VideoCapture(str(path), cv2.CAP_ANY, [cv2.CAP_PROP_N_THREADS, 1])
     if not capture.isOpened():
         raise InputError("not a readable video (unknown format, corrupt or truncated)", path=path,
                          hint="use a format OpenCV reads (MP4, AVI, MOV, ...) or image files")
