@@ -85,20 +85,11 @@ def _write(folder: Path, text: str, name: str = "session.toml") -> Path:
 # --- 1. malformed config: file, line and key ---------------------------------------------
 
 @pytest.mark.parametrize(("old", "new", "line_of", "match"), [
+    # TOML syntax errors
     ("fps = 500.0", "fps = \n", "fps =", "malformed TOML: Invalid value"),
     ('cameras = ["top", "side"]', 'cameras = ["top" "side"]', "cameras", "malformed TOML"),
     ("[track]", "[track", "[track", "malformed TOML"),
-])
-def test_toml_syntax_errors_give_the_line(tmp_path, old, new, line_of, match):
-    text = CONFIG.replace(old, new)
-    path = _write(tmp_path, text)
-    with pytest.raises(ConfigError, match=match) as info:
-        load_config(path)
-    line = _line(text, line_of)
-    assert info.value.line == line and str(info.value).startswith(f"{path}:{line}: ")
-
-
-@pytest.mark.parametrize(("old", "new", "line_of", "match"), [
+    # values of the wrong kind, missing keys and tables
     ("fps = 500.0", 'fps = "fast"', "fps",
      r"session\.fps must be a positive number \(got 'fast'\)"),
     ("[track]\norigin_m = [0.0, 0.0, 0.0]\nyaw_deg = 0.0\n", "", "# a two",
@@ -113,7 +104,7 @@ def test_toml_syntax_errors_give_the_line(tmp_path, old, new, line_of, match):
     ("head_m = [0.025, 0.0, 0.0]", "head_m = [0.025, 0.0, 0.0]\ninertia_kg_m2 = -1",
      "inertia", r"body\.inertia_kg_m2 must be a positive number"),
 ])
-def test_semantic_errors_give_line_and_key(tmp_path, old, new, line_of, match):
+def test_config_errors_give_file_line_and_key(tmp_path, old, new, line_of, match):
     assert old in CONFIG
     text = CONFIG.replace(old, new)
     path = _write(tmp_path, text)
