@@ -197,7 +197,8 @@ def reconstruct_session(config: PipelineConfig, out: str | Path, *,
     """
     out = Path(out)
     if not config.trials:
-        raise ConfigError("the config lists no [[trial]]", path=config.path,
+        raise ConfigError("the config lists no trials ([[trial]] entries or a [trials] "
+                          "pattern)", path=config.path,
                           hint="give the videos of one trial instead")
     names = [t.name for t in config.trials]
     twice = sorted({n for n in names if names.count(n) > 1})
