@@ -152,12 +152,28 @@ def _probe(path: Path) -> MediaInfo:
     return MediaInfo(path, n, clock.fps, width, height, True, tuple(dropped.tolist()))
 
 
+_decode_threads = 0  # FFmpeg decoding threads per video; 0: FFmpeg's choice (all cores)
+
+
+def set_decode_threads(threads: int) -> int:
+    """Set how many threads decode each video from now on (0: FFmpeg's choice); returns
+    the previous setting.
+
+    Worker processes decode with one thread: when files are decoded in parallel, frame
+    threading costs about a third more CPU time for the same throughput. A single video
+    decoded alone gains from several threads on noisy high-speed footage.
+    """
+    global _decode_threads
+    previous, _decode_threads = _decode_threads, max(0, int(threads))
+    return previous
+
+
 def _open_video(path: Path) -> cv2.VideoCapture:
     if not path.is_file():
         raise InputError("no such file", path=path)
-    # one decoding thread: the same speed for one video (frame threading only adds
-    # latency here) at a third less CPU time, and files are decoded in parallel anyway
-    capture = cv2.VideoCapture(str(path), cv2.CAP_ANY, [cv2.CAP_PROP_N_THREADS, 1])
+    capture = (cv2.VideoCapture(str(path)) if not _decode_threads else
+               cv2.VideoCapture(str(path), cv2.CAP_ANY, [cv2.CAP_PROP_N_THREADS,
+                                                         _decode_threads]))
     if not capture.isOpened():
         raise InputError("not a readable video (unknown format, corrupt or truncated)", path=path,
                          hint="use a format OpenCV reads (MP4, AVI, MOV, ...) or image files")

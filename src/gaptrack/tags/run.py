@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 
 from gaptrack.errors import ConfigError, InputError
-from gaptrack.io.media import is_image, iter_frames, probe
+from gaptrack.io.media import is_image, iter_frames, probe, set_decode_threads
 from gaptrack.io.tables import DETECTIONS
 from gaptrack.tags.codebook import Codebook
 from gaptrack.tags.detect import detect
@@ -149,7 +149,9 @@ def detect_files(paths: Sequence[str | Path], options: DetectOptions | None = No
         Images (one frame each) or videos; the camera name is the file's stem.
     options : DetectOptions
     jobs : int, optional
-        Worker processes (default: all cores, at most one per file); 1 runs in-process.
+        Cores to use (default: all): one worker process per file up to that many; with
+        one worker the files run in this process, and a video's decoder then uses
+        several threads unless ``jobs`` is 1.
     progress : callable, optional
         Called as frames complete.
 
@@ -164,16 +166,22 @@ def detect_files(paths: Sequence[str | Path], options: DetectOptions | None = No
     if not paths:
         raise InputError("no input files given")
     total = sum(info.n_frames - info.n_dropped for info in map(probe, paths))
-    jobs = max(1, min(jobs or os.cpu_count() or 1, len(paths)))
+    cores = jobs or os.cpu_count() or 1
+    jobs = max(1, min(cores, len(paths)))
     results: dict[str, dict] = {}
     done = 0
     if jobs == 1:
-        for path in paths:
-            cols = _detect_file(path, options)
-            results[path] = cols
-            done += int(cols["n_frames"])
-            if progress:
-                progress(done, total)
+        # in this process, one file at a time: its decoder may use the cores given
+        previous = set_decode_threads(0 if cores > 1 else 1)
+        try:
+            for path in paths:
+                cols = _detect_file(path, options)
+                results[path] = cols
+                done += int(cols["n_frames"])
+                if progress:
+                    progress(done, total)
+        finally:
+            set_decode_threads(previous)
     else:
         import multiprocessing as mp
 
