@@ -67,6 +67,24 @@ def test_projection_matches_opencv():
     np.testing.assert_allclose(cam.project(pts), ref[:, 0], atol=1e-9)
 
 
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(-0.3, 0.3), min_size=5, max_size=5), st.floats(-5.0, 5.0),
+       st.integers(0, 2**31 - 1))
+def test_projection_is_the_documented_lens_model_with_skew(dist, skew, seed):
+    """``Camera.project`` (OpenCV inside) equals the model written out in numpy
+    (``distort_normalized``, then K with its skew), for any distortion and skew."""
+    from gaptrack.geometry.camera import distort_normalized
+
+    base = _camera(dist=dist)
+    K = base.K.copy()
+    K[0, 1] = skew
+    cam = Camera("c", K, base.dist, base.R, base.t, base.width, base.height)
+    pts = np.random.default_rng(seed).uniform(-0.05, 0.05, (20, 3))
+    xc = cam.to_camera(pts)
+    expected = cam.normalized_to_pixels(distort_normalized(xc[:, :2] / xc[:, 2:], cam.dist))
+    np.testing.assert_allclose(cam.project(pts), expected, rtol=0, atol=1e-7)
+
+
 def test_pixel_centre_convention():
     """A point on the optical axis projects onto the principal point, (W-1)/2, (H-1)/2."""
     cam = _camera(dist=(0, 0, 0, 0, 0))
