@@ -24,3 +24,26 @@ def test_shipped_calibration_objects_load():
     assert names == sorted(p.stem for p in (ROOT / "calibration").glob("*.toml"))
     for name in names:
         assert len(load_object(name).tags) >= (9 if name == "accuracy-object" else 20)
+
+
+def test_shipped_pipeline_configs_load(tmp_path):
+    """Every ``pipelines/*.toml`` loads; the session template finds its trial folders and
+    takes gap lengths and individuals from its CSV."""
+    import math
+    import shutil
+
+    from gaptrack.config import load_config
+
+    for path in sorted((ROOT / "pipelines").glob("*.toml")):
+        if path.name != "animal-session.toml":
+            assert load_config(path).body.tag_ids
+    session = tmp_path / "session"
+    (session / "trials" / "A1-001").mkdir(parents=True)
+    (session / "trials" / "A2-001").mkdir()
+    shutil.copy(ROOT / "pipelines" / "animal-session.toml", session)
+    (session / "trials.csv").write_text("trial,gap_length_m,individual\n"
+                                        "A1-001,0.04,A1\nA2-001,inf,A2\n")
+    cfg = load_config(session / "animal-session.toml")
+    assert [(t.name, t.gap_length_m, t.individual) for t in cfg.trials] == [
+        ("A1-001", 0.04, "A1"), ("A2-001", math.inf, "A2")]
+    assert cfg.calibration["images"] == "calibration/{camera}.png"
