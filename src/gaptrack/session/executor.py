@@ -1,8 +1,8 @@
 """Running independent tasks (a session's trials) in parallel: local processes or Dask.
 
-Locally, tasks run in a :class:`concurrent.futures.ProcessPoolExecutor` with the
-``spawn`` start method (as :func:`gaptrack.tags.run.detect_files` does: no forked copies
-of threads or open video decoders); ``jobs=1`` runs them in this process. With a
+Locally, tasks run in :func:`gaptrack.workers.run_in_pool` (spawned worker processes
+that die with the run, the pool :func:`gaptrack.tags.run.detect_files` uses too);
+``jobs=1`` runs them in this process. With a
 ``scheduler`` they run on a Dask cluster (``pip install "gaptrack[cluster]"``): the
 address of a running scheduler, ``"slurm"`` or ``"pbs"`` for a ``dask_jobqueue``
 cluster, or a ``distributed.Client``.
@@ -16,12 +16,11 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from contextlib import ExitStack
 from typing import Any, TypeVar
 
 from gaptrack.errors import ConfigError
-from gaptrack.workers import setup_worker
+from gaptrack.workers import report, run_in_pool
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -30,7 +29,6 @@ Progress = Callable[[int, int, int, int | None, str], None]
 """``progress(done_tasks, total_tasks, frames_done, frames_total or None, label)``."""
 
 CLUSTER_HINT = 'pip install "gaptrack[cluster]"'
-_POLL_S = 0.2
 
 
 def plan_workers(jobs: int | None, n_tasks: int, scheduler: object = None) -> tuple[int, int]:
@@ -53,24 +51,14 @@ def _jobs(jobs: int | None) -> int:
     return jobs
 
 
-_queue: Any = None  # a worker process's progress queue (set by _init_worker)
-
-
-def _init_worker(queue: Any, parent_pid: int) -> None:
-    """Worker set-up: the progress queue (and :func:`gaptrack.workers.setup_worker`)."""
-    global _queue
-    _queue = queue
-    setup_worker(parent_pid)
-
-
-class _QueueTick:
-    """A picklable ``tick`` that sends ``(label, frames)`` through the worker's queue."""
+class _Tick:
+    """A picklable ``tick`` that reports ``(label, frames)`` from a worker."""
 
     def __init__(self, label: str):
         self.label = label
 
     def __call__(self, frames: int) -> None:
-        _queue.put((self.label, frames))
+        report((self.label, frames))
 
 
 class _Display:
@@ -147,22 +135,10 @@ def _run_here(fn, tasks, display: _Display, label) -> Iterator[tuple[Any, Any]]:
 
 def _run_pool(fn, tasks, workers: int, display: _Display,
               label) -> Iterator[tuple[Any, Any]]:
-    import multiprocessing as mp
-
-    ctx = mp.get_context("spawn")
-    queue = ctx.Queue()
-    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
-                             initargs=(queue, os.getpid())) as pool:
-        futures: dict[Future, Any] = {pool.submit(fn, t, _QueueTick(label(t))): t
-                                      for t in tasks}
-        pending = set(futures)
-        while pending:
-            finished, pending = wait(pending, timeout=_POLL_S, return_when=FIRST_COMPLETED)
-            while not queue.empty():
-                display.frames_done(*queue.get())
-            for fut in finished:
-                err = fut.exception()
-                yield futures[fut], fut.result() if err is None else err
+    calls = [(t, _Tick(label(t))) for t in tasks]
+    for k, result in run_in_pool(fn, calls, workers,
+                                 lambda message: display.frames_done(*message)):
+        yield tasks[k], result
 
 
 def _run_dask(fn, tasks, scheduler: object, jobs: int,

@@ -10,7 +10,6 @@ from __future__ import annotations
 import os
 from collections import deque
 from collections.abc import Callable, Sequence
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,7 +22,7 @@ from gaptrack.io.tables import DETECTIONS
 from gaptrack.tags.codebook import Codebook
 from gaptrack.tags.detect import detect
 from gaptrack.tags.track import track
-from gaptrack.workers import setup_worker
+from gaptrack.workers import report, run_in_pool
 
 Progress = Callable[[int, int], None]
 """``progress(frames_done, frames_total)`` across all inputs."""
@@ -71,21 +70,13 @@ def camera_name(path: str | Path) -> str:
     return Path(path).stem
 
 
-_queue = None  # a worker process's progress queue (set by _init_worker)
-
-
-def _init_worker(queue, parent_pid: int) -> None:
-    """Worker set-up: the progress queue (and :func:`gaptrack.workers.setup_worker`)."""
-    global _queue
-    _queue = queue
-    setup_worker(parent_pid)
-
-
-def _detect_file(path: str, options: DetectOptions) -> dict[str, np.ndarray]:
+def _detect_file(path: str, options: DetectOptions,
+                 tick: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
     """Detect every frame of one file; returns column arrays (no pandas in the loop).
 
     Frames keep the indices :func:`iter_frames` gives them (a video's timestamps), so
-    detections after dropped frames land on their true frame numbers.
+    detections after dropped frames land on their true frame numbers. ``tick(frames)``
+    reports progress along the way.
     """
     book = options.codebook()
     frames, ids, corners, hamming, quality = [], [], [], [], []
@@ -106,10 +97,10 @@ def _detect_file(path: str, options: DetectOptions) -> dict[str, np.ndarray]:
             hamming.append(det.hamming)
             quality.append(det.quality)
         done += 1
-        if _queue is not None and done % _REPORT_EVERY == 0:
-            _queue.put(_REPORT_EVERY)
-    if _queue is not None and done % _REPORT_EVERY:
-        _queue.put(done % _REPORT_EVERY)
+        if tick is not None and done % _REPORT_EVERY == 0:
+            tick(_REPORT_EVERY)
+    if tick is not None and done % _REPORT_EVERY:
+        tick(done % _REPORT_EVERY)
     return {"frame": np.asarray(frames, dtype=np.int64), "tag_id": np.asarray(ids, dtype=np.int64),
             "corners": np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2),
             "hamming": np.asarray(hamming, dtype=np.int64),
@@ -183,21 +174,16 @@ def detect_files(paths: Sequence[str | Path], options: DetectOptions | None = No
         finally:
             set_decode_threads(previous)
     else:
-        import multiprocessing as mp
+        def frames_done(frames: int) -> None:
+            nonlocal done
+            done += frames
+            if progress:
+                progress(min(done, total), total)
 
-        ctx = mp.get_context("spawn")
-        queue = ctx.Queue()
-        with ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_init_worker,
-                                 initargs=(queue, os.getpid())) as pool:
-            futures = {pool.submit(_detect_file, p, options): p for p in paths}
-            pending = set(futures)
-            while pending:
-                finished, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
-                while not queue.empty():
-                    done += queue.get()
-                if progress:
-                    progress(min(done, total), total)
-                for fut in finished:
-                    results[futures[fut]] = fut.result()  # re-raises a worker's error
+        for k, cols in run_in_pool(_detect_file, [(p, options, report) for p in paths], jobs,
+                                   frames_done):
+            if isinstance(cols, BaseException):
+                raise cols  # a worker's error, e.g. an unreadable file
+            results[paths[k]] = cols
     frames = [_to_frame(p, results[p]) for p in paths]
     return pd.concat(frames, ignore_index=True)
