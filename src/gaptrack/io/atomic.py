@@ -17,6 +17,10 @@ from pathlib import Path
 
 from gaptrack.errors import DiskFullError, OutputError, OutputExistsError
 
+PARTIAL_GLOB = ".*.part*"
+"""Temporary files of :func:`atomic_path` (``.<stem>.<random><suffix>.part<suffix>``):
+never outputs, left behind only by a killed writer."""
+
 _UMASK = os.umask(0)
 os.umask(_UMASK)
 
@@ -88,3 +92,14 @@ def write_atomic(path: str | Path, writer: Callable[[Path], None], *, force: boo
     with atomic_path(path, force=force) as tmp:
         writer(tmp)
     return Path(path)
+
+
+def remove_partials(folder: str | Path) -> list[Path]:
+    """Delete the temporary files an interrupted (killed) writer left in ``folder``.
+
+    Only safe when no other process is writing into ``folder``. Returns the files removed.
+    """
+    found = sorted(p for p in Path(folder).glob(PARTIAL_GLOB) if p.is_file())
+    for path in found:
+        path.unlink(missing_ok=True)
+    return found

@@ -31,9 +31,6 @@ from gaptrack.io.atomic import write_atomic
 MANIFEST = "manifest.json"
 PENDING = ""
 """Key of a stage that started but did not finish (never up to date)."""
-PARTIAL_GLOB = ".*.part*"
-"""Temporary files of :func:`gaptrack.io.atomic.atomic_path` (``.<stem>.<random><suffix>.part
-<suffix>``): never outputs, left behind only by a killed run."""
 
 _CHUNK = 1 << 20
 _DIGESTS: dict[tuple[str, int, int], str] = {}
@@ -154,11 +151,3 @@ def check_outputs(folder: str | Path, names: Iterable[str], *, force: bool) -> N
             raise OutputExistsError("output exists and was not written by this session",
                                     path=path, hint="pass --force to overwrite it, or "
                                                     "choose another output folder")
-
-
-def remove_partials(folder: str | Path) -> list[Path]:
-    """Delete the temporary files a killed run left in ``folder``; returns them."""
-    found = sorted(p for p in Path(folder).glob(PARTIAL_GLOB) if p.is_file())
-    for path in found:
-        path.unlink(missing_ok=True)
-    return found

@@ -28,14 +28,13 @@ from gaptrack.calibration.calibrate import calibrate_images, write_calibration
 from gaptrack.calibration.objects import OBJECT_DIR, load_object
 from gaptrack.config import PipelineConfig
 from gaptrack.errors import ConfigError, GaptrackError, InputError
-from gaptrack.io.atomic import check_writable
+from gaptrack.io.atomic import check_writable, remove_partials
 from gaptrack.io.tables import SESSION, TRIAL, read_table, write_table
 from gaptrack.session.cache import (
     PENDING,
     Manifest,
     check_outputs,
     file_digest,
-    remove_partials,
     stage_key,
 )
 from gaptrack.session.executor import Progress, plan_workers, run_tasks
