@@ -1,7 +1,11 @@
-"""Frames in and out: images and videos through OpenCV, with clear errors.
+"""Frames in and out: images through OpenCV, videos through PyAV (FFmpeg), with clear
+errors.
 
-Every reader yields grey or colour frames exactly as stored (uint8 or uint16); callers
-convert. Videos are streamed frame by frame, never held in memory whole.
+Images are read exactly as stored (grey or colour, uint8 or uint16). Video frames are
+handed over as their stored luma plane: no colour conversion, which would cost as much
+as the decoding itself. That plane keeps the video's grey range (16-235 for the usual
+"limited range" H.264 footage); the tag detector adapts to the contrast it sees. Videos
+are streamed frame by frame, never held in memory whole.
 
 Frame indices of a video come from its presentation timestamps: a high-speed camera that
 drops frames leaves jumps in the timestamps, and the frames after a jump keep their true
@@ -12,21 +16,18 @@ without usable timestamps is indexed frame by frame.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
+import av
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from gaptrack.errors import InputError
 from gaptrack.io.atomic import atomic_path
-
-# FFmpeg's own log lines (e.g. "moov atom not found") would duplicate our one-line errors
-os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm", ".webp"}
 
@@ -67,14 +68,14 @@ class _Clock:
     """A video's frame timing from its packets' presentation timestamps."""
 
     fps: float
+    first_pts: int
+    """Presentation timestamp of frame 0 (stream time base)."""
     indices: NDArray[np.int64]
     """Frame index of every stored frame, in presentation order."""
 
 
 def _clock(path: Path) -> _Clock | None:
     """Frame timing from the container's timestamps; None when they are unusable."""
-    import av
-
     try:
         with av.open(str(path)) as container:
             stream = container.streams.video[0]
@@ -93,7 +94,7 @@ def _clock(path: Path) -> _Clock | None:
     indices = np.rint((pts - pts[0]) * time_base * fps).astype(np.int64)
     if np.diff(indices).min() <= 0:
         return None
-    return _Clock(fps, indices)
+    return _Clock(fps, int(pts[0]), indices)
 
 
 def is_image(path: str | Path) -> bool:
@@ -136,14 +137,19 @@ def _probe(path: Path) -> MediaInfo:
     if is_image(path):
         image = read_image(path)
         return MediaInfo(path, 1, float("nan"), image.shape[1], image.shape[0], False)
-    capture = _open_video(path)
-    try:
-        n = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
-        fps = float(capture.get(cv2.CAP_PROP_FPS))
-        width = int(capture.get(cv2.CAP_PROP_FRAME_WIDTH))
-        height = int(capture.get(cv2.CAP_PROP_FRAME_HEIGHT))
-    finally:
-        capture.release()
+    with _open_video(path) as container:
+        stream = container.streams.video[0]
+        width, height = stream.codec_context.width, stream.codec_context.height
+        fps = float(stream.guessed_rate or stream.average_rate or 0)
+        n = stream.frames or (round(float(stream.duration * stream.time_base) * fps)
+                              if stream.duration and fps else 0)
+        try:
+            first = next(container.decode(stream), None)
+        except av.FFmpegError:
+            first = None
+        if first is None:
+            raise InputError("video holds no readable frame (empty, truncated or corrupt)",
+                             path=path)
     clock = _clock(path)
     if clock is None:
         return MediaInfo(path, n, fps, width, height, True)
@@ -168,54 +174,80 @@ def set_decode_threads(threads: int) -> int:
     return previous
 
 
-def _open_video(path: Path) -> cv2.VideoCapture:
+def _open_video(path: Path) -> av.container.InputContainer:
     if not path.is_file():
         raise InputError("no such file", path=path)
-    capture = (cv2.VideoCapture(str(path)) if not _decode_threads else
-               cv2.VideoCapture(str(path), cv2.CAP_ANY, [cv2.CAP_PROP_N_THREADS,
-                                                         _decode_threads]))
-    if not capture.isOpened():
-        raise InputError("not a readable video (unknown format, corrupt or truncated)", path=path,
-                         hint="use a format OpenCV reads (MP4, AVI, MOV, ...) or image files")
-    ok, _ = capture.read()
-    if not ok:
-        capture.release()
-        raise InputError("video holds no readable frame (empty, truncated or corrupt)", path=path)
-    capture.set(cv2.CAP_PROP_POS_FRAMES, 0)
-    return capture
+    unreadable = InputError("not a readable video (unknown format, corrupt or truncated)",
+                            path=path, hint="use a video FFmpeg reads (MP4, AVI, MOV, ...) "
+                            "or image files")
+    try:
+        container = av.open(str(path))
+    except av.FFmpegError as err:
+        raise unreadable from err
+    if not container.streams.video:
+        container.close()
+        raise unreadable
+    stream = container.streams.video[0]
+    stream.thread_type = "NONE" if _decode_threads == 1 else "AUTO"
+    stream.thread_count = _decode_threads
+    return container
 
 
-def iter_frames(path: str | Path, *, grey: bool = True) -> Iterator[tuple[int, NDArray]]:
-    """Yield ``(frame_index, frame)`` for an image (one frame) or a video.
+def _luma(frame: av.VideoFrame) -> NDArray:
+    """The stored grey levels of a decoded frame: its Y plane, without a copy.
+
+    Grey and 8-bit YUV frames (every H.264/H.265/MJPEG camera file) hand over the luma
+    plane as stored, with no colour conversion; any other pixel format is converted to
+    8-bit grey by FFmpeg.
+    """
+    name = frame.format.name
+    if name in _LUMA_FORMATS:
+        plane = frame.planes[0]
+        rows = np.frombuffer(plane, np.uint8).reshape(frame.height, plane.line_size)
+        return rows[:, :frame.width]
+    if name.startswith("gray16"):
+        return frame.to_ndarray(format="gray16le")
+    return frame.to_ndarray(format="gray")
+
+
+# 8-bit formats whose first plane is the picture's luma (or grey) at full size
+_LUMA_FORMATS = frozenset({"gray", "yuv420p", "yuvj420p", "yuv422p", "yuvj422p", "yuv444p",
+                           "yuvj444p", "yuv440p", "yuvj440p", "yuv411p", "nv12", "nv21",
+                           "nv16", "nv24"})
+
+
+def iter_frames(path: str | Path) -> Iterator[tuple[int, NDArray]]:
+    """Yield ``(frame_index, grey_frame)`` for an image (one frame) or a video.
 
     A video's indices follow its timestamps, so they skip dropped frames (see the module
-    docstring). With ``grey=True`` colour frames are converted to one channel; 16-bit
-    images are passed through unchanged.
+    docstring). Frames are the stored luma (uint8, or uint16 for 16-bit grey); colour
+    images are converted to one channel.
+
+    Raises
+    ------
+    InputError
+        For a missing or unreadable file, or a video that cannot be decoded to its end.
     """
     path = Path(path)
     if is_image(path):
         image = read_image(path)
-        yield 0, to_grey(image, path) if grey else image
+        yield 0, to_grey(image, path)
         return
-    capture = _open_video(path)
     clock = _clock(path)
-    try:
-        ok, frame = capture.read()
-        if clock is None:
-            index = 0
-            while ok:
-                yield index, to_grey(frame, path) if grey else frame
-                index += 1
-                ok, frame = capture.read()
-            return
-        first_ms = capture.get(cv2.CAP_PROP_POS_MSEC)
-        per_ms = 1e-3 * clock.fps
-        while ok:
-            index = round((capture.get(cv2.CAP_PROP_POS_MSEC) - first_ms) * per_ms)
-            yield index, to_grey(frame, path) if grey else frame
-            ok, frame = capture.read()
-    finally:
-        capture.release()
+    with _open_video(path) as container:
+        stream = container.streams.video[0]
+        per_pts = float(stream.time_base) * clock.fps if clock else 0.0
+        index = -1
+        try:
+            for frame in container.decode(stream):
+                if clock is None or frame.pts is None:
+                    index += 1
+                else:
+                    index = round((frame.pts - clock.first_pts) * per_pts)
+                yield index, _luma(frame)
+        except av.FFmpegError as err:
+            raise InputError(f"video cannot be decoded after frame {index} ({err})",
+                             path=path) from err
 
 
 def to_grey(image: NDArray, path: str | Path | None = None) -> NDArray:
