@@ -84,10 +84,6 @@ def to_int(codes: ArrayLike) -> NDArray[np.int64]:
     return (codes.reshape(*codes.shape[:-2], 25) * _WEIGHTS).sum(-1)
 
 
-def _popcount(x: NDArray[np.int64]) -> NDArray[np.int64]:
-    return np.bitwise_count(x).astype(np.int64)
-
-
 @cache
 def _usable_ids() -> NDArray[np.int64]:
     """IDs whose code passes the check in exactly one rotation."""
@@ -96,22 +92,26 @@ def _usable_ids() -> NDArray[np.int64]:
 
 
 def _greedy(min_distance: int, against_rotations: bool) -> NDArray[np.int64]:
+    """IDs in order, each kept when its code is ``min_distance`` or more bits from the
+    all-zero code and from every code kept before it (and their rotations).
+
+    A table of all 2**25 codes marks those closer than ``min_distance`` to a kept code
+    (its Hamming ball), so each candidate is one lookup.
+    """
     ids = _usable_ids()
     canonical = to_int(encode(ids))
     rotated = to_int(rotations(encode(ids)))  # (N, 4)
-    kept_codes = np.empty(4 * len(ids), dtype=np.int64)
-    n_codes = 0
-    kept: list[int] = []
-    per_kept = 4 if against_rotations else 1
-    for i, code in enumerate(canonical):
-        if _popcount(code) < min_distance:
+    ball = np.array([m for h in range(min_distance) for m in _flip_masks(h)], dtype=np.int64)
+    blocked = np.zeros(1 << 25, dtype=bool)
+    blocked[ball] = True  # near the all-zero code
+    kept = []
+    for i, code in enumerate(canonical.tolist()):
+        if blocked[code]:
             continue
-        if n_codes and _popcount(kept_codes[:n_codes] ^ code).min() < min_distance:
-            continue
-        kept.append(int(ids[i]))
-        kept_codes[n_codes : n_codes + per_kept] = rotated[i] if against_rotations else code
-        n_codes += per_kept
-    return np.asarray(kept, dtype=np.int64)
+        kept.append(i)
+        near = rotated[i] if against_rotations else rotated[i, :1]
+        blocked[(near[:, None] ^ ball).ravel()] = True
+    return ids[kept]
 
 
 @cache
@@ -227,16 +227,16 @@ class Codebook:
         """Codebook of a standard list (``master``, ``rotation-safe``, ``robust``)."""
         return _named_codebook(name)
 
-    def _distances(self, chunk: int = 512) -> tuple[int, int]:
+    def _distances(self, chunk: int = 128) -> tuple[int, int]:
         canonical = self._rotated[:, 0]
-        self_distance = int(_popcount(self._rotated[:, 1:] ^ canonical[:, None]).min())
+        self_distance = int(np.bitwise_count(self._rotated[:, 1:] ^ canonical[:, None]).min())
         # rotation preserves Hamming distance, so canonical-vs-all-rotations suffices
         flat = self._rotated.ravel()
         owner = np.repeat(np.arange(len(self.ids)), 4)
         id_distance = 25
         for start in range(0, len(canonical), chunk):
             rows = np.arange(start, min(start + chunk, len(canonical)))
-            dist = _popcount(canonical[rows, None] ^ flat[None, :])
+            dist = np.bitwise_count(canonical[rows, None] ^ flat[None, :])
             dist[owner[None, :] == rows[:, None]] = 25
             id_distance = min(id_distance, int(dist.min()))
             if id_distance <= 1:
