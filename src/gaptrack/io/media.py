@@ -38,7 +38,9 @@ class MediaInfo:
 
     ``n_frames`` counts frame indices from the first stored frame to the last, dropped
     ones included; ``dropped`` lists the indices with no stored frame (a video whose
-    timestamps jump) and ``fps`` is the stream's rate from its timestamps.
+    timestamps jump) and ``fps`` is the stream's rate from its timestamps. ``keyframes``
+    are the indices a decoder can start from (:func:`keyframe_segments`); empty when the
+    video has no usable timestamps.
     """
 
     path: Path
@@ -48,6 +50,7 @@ class MediaInfo:
     height: int
     is_video: bool
     dropped: tuple[int, ...] = ()
+    keyframes: tuple[int, ...] = ()
 
     @property
     def n_dropped(self) -> int:
@@ -72,6 +75,8 @@ class _Clock:
     """Presentation timestamp of frame 0 (stream time base)."""
     indices: NDArray[np.int64]
     """Frame index of every stored frame, in presentation order."""
+    keyframes: NDArray[np.int64]
+    """Frame indices of the keyframes."""
 
 
 def _clock(path: Path) -> _Clock | None:
@@ -81,10 +86,14 @@ def _clock(path: Path) -> _Clock | None:
             stream = container.streams.video[0]
             time_base = float(stream.time_base)
             declared = float(stream.guessed_rate or 0)
-            pts = np.sort(np.fromiter((p.pts for p in container.demux(stream)
-                                       if p.pts is not None and not p.is_discard), np.int64))
+            packets = np.array([(p.pts, p.is_keyframe) for p in container.demux(stream)
+                                if p.pts is not None and not p.is_discard], np.int64)
     except (av.FFmpegError, IndexError, TypeError):  # no video stream, no time base
         return None
+    if len(packets) == 0:
+        return None
+    packets = packets[np.argsort(packets[:, 0], kind="stable")]
+    pts = packets[:, 0]
     steps = np.diff(pts)
     if len(steps) == 0 or steps.min() <= 0:
         return None
@@ -94,7 +103,7 @@ def _clock(path: Path) -> _Clock | None:
     indices = np.rint((pts - pts[0]) * time_base * fps).astype(np.int64)
     if np.diff(indices).min() <= 0:
         return None
-    return _Clock(fps, int(pts[0]), indices)
+    return _Clock(fps, int(pts[0]), indices, indices[packets[:, 1] == 1])
 
 
 def is_image(path: str | Path) -> bool:
@@ -155,7 +164,23 @@ def _probe(path: Path) -> MediaInfo:
         return MediaInfo(path, n, fps, width, height, True)
     n = int(clock.indices[-1]) + 1
     dropped = np.setdiff1d(np.arange(n), clock.indices)
-    return MediaInfo(path, n, clock.fps, width, height, True, tuple(dropped.tolist()))
+    return MediaInfo(path, n, clock.fps, width, height, True, tuple(dropped.tolist()),
+                     tuple(clock.keyframes.tolist()))
+
+
+def keyframe_segments(info: MediaInfo, min_frames: int) -> list[tuple[int, int]]:
+    """Split a video's frames into ranges ``[start, stop)`` that start at keyframes.
+
+    Each range holds at least ``min_frames`` frame indices (unless the whole video holds
+    fewer), so the ranges can be decoded and processed independently, in parallel, at
+    the cost of one seek each. The split depends only on the file, never on how many
+    workers run. An image, or a video without keyframe timestamps, is one range.
+    """
+    starts = [0]
+    for k in info.keyframes:
+        if k - starts[-1] >= min_frames and info.n_frames - k >= min_frames:
+            starts.append(k)
+    return list(zip(starts, [*starts[1:], info.n_frames], strict=True))
 
 
 _decode_threads = 0  # FFmpeg decoding threads per video; 0: FFmpeg's choice (all cores)
@@ -216,12 +241,14 @@ _LUMA_FORMATS = frozenset({"gray", "yuv420p", "yuvj420p", "yuv422p", "yuvj422p",
                            "nv16", "nv24"})
 
 
-def iter_frames(path: str | Path) -> Iterator[tuple[int, NDArray]]:
+def iter_frames(path: str | Path, start: int = 0,
+                stop: int | None = None) -> Iterator[tuple[int, NDArray]]:
     """Yield ``(frame_index, grey_frame)`` for an image (one frame) or a video.
 
     A video's indices follow its timestamps, so they skip dropped frames (see the module
     docstring). Frames are the stored luma (uint8, or uint16 for 16-bit grey); colour
-    images are converted to one channel.
+    images are converted to one channel. Only frames with ``start <= index < stop`` are
+    yielded; decoding starts at the keyframe before ``start``.
 
     Raises
     ------
@@ -230,8 +257,8 @@ def iter_frames(path: str | Path) -> Iterator[tuple[int, NDArray]]:
     """
     path = Path(path)
     if is_image(path):
-        image = read_image(path)
-        yield 0, to_grey(image, path)
+        if start <= 0 and (stop is None or stop > 0):
+            yield 0, to_grey(read_image(path), path)
         return
     clock = _clock(path)
     with _open_video(path) as container:
@@ -239,12 +266,17 @@ def iter_frames(path: str | Path) -> Iterator[tuple[int, NDArray]]:
         per_pts = float(stream.time_base) * clock.fps if clock else 0.0
         index = -1
         try:
+            if start > 0 and clock is not None:
+                container.seek(clock.first_pts + int(start / per_pts), stream=stream)
             for frame in container.decode(stream):
                 if clock is None or frame.pts is None:
                     index += 1
                 else:
                     index = round((frame.pts - clock.first_pts) * per_pts)
-                yield index, _luma(frame)
+                if stop is not None and index >= stop:
+                    break
+                if index >= start:
+                    yield index, _luma(frame)
         except av.FFmpegError as err:
             raise InputError(f"video cannot be decoded after frame {index} ({err})",
                              path=path) from err
@@ -272,13 +304,15 @@ class VideoWriter:
     lossless). Use as a context manager: the file appears under its final name only
     after a clean close, so an interrupted render never leaves a truncated video.
     ``write(frame, index)`` stamps a frame with its index at ``fps``; skipping indices
-    leaves timestamp jumps, as a camera that dropped frames does.
+    leaves timestamp jumps, as a camera that dropped frames does. ``keyframe_every``
+    sets the largest distance between keyframes (default: the encoder's, 250 frames).
     """
 
     def __init__(self, path: str | Path, fps: float, size: tuple[int, int], *,
-                 crf: int = 18, force: bool = True):
+                 crf: int = 18, force: bool = True, keyframe_every: int | None = None):
         self.path = Path(path)
         self.fps, self.size, self.crf, self.force = fps, size, crf, force
+        self.keyframe_every = keyframe_every
         self._ctx = None
         self._container = None
         self._stream = None
@@ -298,6 +332,8 @@ class VideoWriter:
             stream.width, stream.height = self.size
             stream.pix_fmt = "yuv420p"
             stream.options = {"crf": str(self.crf), "preset": "fast"}
+            if self.keyframe_every:
+                stream.codec_context.gop_size = self.keyframe_every
             stream.codec_context.time_base = 1 / rate
             self._stream = stream
         except (av.FFmpegError, ValueError) as err:

@@ -1,8 +1,13 @@
-"""Detection over image and video files, in parallel across files.
+"""Detection over image and video files, in parallel across files and video segments.
 
 The library call :func:`gaptrack.tags.detect.detect` stays single-threaded; this module
-spreads whole files over worker processes and gathers one ``detections`` table. The hot
-loop keeps plain arrays; the table is built once at the end.
+spreads the work over worker processes and gathers one ``detections`` table. A unit of
+work is a file, or a segment of a long video: videos are split at keyframes into
+segments of at least ``DetectOptions.segment_frames`` frames
+(:func:`gaptrack.io.media.keyframe_segments`), each tracked from its own first frame, so
+three cameras' videos share two cores evenly. The split depends only on the files, so
+the table is the same for any number of workers. The hot loop keeps plain arrays; the
+table is built once at the end.
 """
 
 from __future__ import annotations
@@ -17,7 +22,13 @@ import numpy as np
 import pandas as pd
 
 from gaptrack.errors import ConfigError, InputError
-from gaptrack.io.media import is_image, iter_frames, probe, set_decode_threads
+from gaptrack.io.media import (
+    is_image,
+    iter_frames,
+    keyframe_segments,
+    probe,
+    set_decode_threads,
+)
 from gaptrack.io.tables import DETECTIONS
 from gaptrack.tags.codebook import Codebook
 from gaptrack.tags.detect import detect
@@ -40,6 +51,8 @@ class DetectOptions:
     min_side_px: float = 10.0
     tracking: bool = True
     """Videos: search near known tags between full-frame detections (``track``)."""
+    segment_frames: int = 200
+    """Videos are processed in keyframe-aligned segments of at least this many frames."""
 
     def codebook(self) -> Codebook:
         if self.ids is not None:
@@ -70,9 +83,10 @@ def camera_name(path: str | Path) -> str:
     return Path(path).stem
 
 
-def _detect_file(path: str, options: DetectOptions,
+def _detect_file(path: str, options: DetectOptions, segment: tuple[int, int],
                  tick: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
-    """Detect every frame of one file; returns column arrays (no pandas in the loop).
+    """Detect the frames ``[start, stop)`` of one file; returns column arrays (no pandas
+    in the loop).
 
     Frames keep the indices :func:`iter_frames` gives them (a video's timestamps), so
     detections after dropped frames land on their true frame numbers. ``tick(frames)``
@@ -85,10 +99,11 @@ def _detect_file(path: str, options: DetectOptions,
               "min_side_px": options.min_side_px}
     if options.tracking and not is_image(path):
         indices: deque[int] = deque()  # of the frames handed to track, not yet returned
-        frames_in = (indices.append(i) or f for i, f in iter_frames(path))
+        frames_in = (indices.append(i) or f for i, f in iter_frames(path, *segment))
         per_frame = ((indices.popleft(), found) for found in track(frames_in, **kwargs))
     else:
-        per_frame = ((index, detect(frame, **kwargs)) for index, frame in iter_frames(path))
+        per_frame = ((index, detect(frame, **kwargs))
+                     for index, frame in iter_frames(path, *segment))
     for index, found in per_frame:
         for det in found:
             frames.append(index)
@@ -105,6 +120,12 @@ def _detect_file(path: str, options: DetectOptions,
             "corners": np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2),
             "hamming": np.asarray(hamming, dtype=np.int64),
             "quality": np.asarray(quality, dtype=np.float64), "n_frames": np.array(done)}
+
+
+def _joined(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """Column arrays of a file's segments, in order."""
+    return {k: (np.concatenate([p[k] for p in parts]) if k != "n_frames"
+                else np.array(sum(int(p[k]) for p in parts))) for k in parts[0]}
 
 
 def _to_frame(path: str, cols: dict[str, np.ndarray]) -> pd.DataFrame:
@@ -140,9 +161,9 @@ def detect_files(paths: Sequence[str | Path], options: DetectOptions | None = No
         Images (one frame each) or videos; the camera name is the file's stem.
     options : DetectOptions
     jobs : int, optional
-        Cores to use (default: all): one worker process per file up to that many; with
-        one worker the files run in this process, and a video's decoder then uses
-        several threads unless ``jobs`` is 1.
+        Cores to use (default: all): one worker process per file or video segment up to
+        that many; with one worker the files run in this process, and a video's decoder
+        then uses several threads unless ``jobs`` is 1.
     progress : callable, optional
         Called as frames complete.
 
@@ -156,19 +177,21 @@ def detect_files(paths: Sequence[str | Path], options: DetectOptions | None = No
     paths = [str(p) for p in paths]
     if not paths:
         raise InputError("no input files given")
-    total = sum(info.n_frames - info.n_dropped for info in map(probe, paths))
+    infos = [probe(p) for p in paths]
+    total = sum(info.n_frames - info.n_dropped for info in infos)
+    units = [(path, segment) for path, info in zip(paths, infos, strict=True)
+             for segment in keyframe_segments(info, options.segment_frames)]
     cores = jobs or os.cpu_count() or 1
-    jobs = max(1, min(cores, len(paths)))
-    results: dict[str, dict] = {}
+    jobs = max(1, min(cores, len(units)))
+    parts: list[dict | None] = [None] * len(units)
     done = 0
     if jobs == 1:
-        # in this process, one file at a time: its decoder may use the cores given
+        # in this process, one unit at a time: its decoder may use the cores given
         previous = set_decode_threads(0 if cores > 1 else 1)
         try:
-            for path in paths:
-                cols = _detect_file(path, options)
-                results[path] = cols
-                done += int(cols["n_frames"])
+            for k, (path, segment) in enumerate(units):
+                parts[k] = _detect_file(path, options, segment)
+                done += int(parts[k]["n_frames"])
                 if progress:
                     progress(done, total)
         finally:
@@ -180,10 +203,11 @@ def detect_files(paths: Sequence[str | Path], options: DetectOptions | None = No
             if progress:
                 progress(min(done, total), total)
 
-        for k, cols in run_in_pool(_detect_file, [(p, options, report) for p in paths], jobs,
-                                   frames_done):
+        calls = [(path, options, segment, report) for path, segment in units]
+        for k, cols in run_in_pool(_detect_file, calls, jobs, frames_done):
             if isinstance(cols, BaseException):
                 raise cols  # a worker's error, e.g. an unreadable file
-            results[paths[k]] = cols
-    frames = [_to_frame(p, results[p]) for p in paths]
+            parts[k] = cols
+    frames = [_to_frame(path, _joined([c for (p, _), c in zip(units, parts, strict=True)
+                                       if p == path])) for path in paths]
     return pd.concat(frames, ignore_index=True)

@@ -1,0 +1,107 @@
+"""Tests of video reading (gaptrack.io.media): luma frames, keyframe segments, seeking."""
+
+from __future__ import annotations
+
+from itertools import pairwise
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from gaptrack.io.media import MediaInfo, VideoWriter, iter_frames, keyframe_segments, probe
+from gaptrack.tags.run import DetectOptions, detect_files
+from tests.test_track import trial_frames  # noqa: F401  (fixture)
+
+SIZE = (160, 96)
+
+
+def _noise_video(path: Path, n: int, keyframe_every: int) -> list[np.ndarray]:
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 256, (SIZE[1], SIZE[0]), dtype=np.uint8) for _ in range(n)]
+    with VideoWriter(path, 500.0, SIZE, keyframe_every=keyframe_every) as writer:
+        for f in frames:
+            writer.write(f)
+    return frames
+
+
+def test_frames_are_the_stored_limited_range_luma(tmp_path):
+    """Grey levels g are stored as luma 16 + g * 219 / 255 and handed over unchanged."""
+    path = tmp_path / "flat.mp4"
+    levels = [0, 64, 128, 255]
+    with VideoWriter(path, 500.0, SIZE) as writer:
+        for g in levels:
+            writer.write(np.full((SIZE[1], SIZE[0]), g, np.uint8))
+    frames = [f for _, f in iter_frames(path)]
+    assert all(f.dtype == np.uint8 and f.shape == (SIZE[1], SIZE[0]) for f in frames)
+    for g, f in zip(levels, frames, strict=True):
+        assert abs(float(np.median(f)) - (16 + g * 219 / 255)) <= 1
+
+
+def test_segments_decode_exactly_the_frames_of_a_full_pass(tmp_path):
+    path = tmp_path / "gop.mp4"
+    _noise_video(path, 60, keyframe_every=10)
+    info = probe(path)
+    assert info.keyframes[:1] == (0,) and len(info.keyframes) >= 5
+    segments = keyframe_segments(info, 15)
+    assert len(segments) >= 2 and all(start in info.keyframes for start, _ in segments)
+    full = [(i, f.copy()) for i, f in iter_frames(path)]
+    parts = [(i, f.copy()) for start, stop in segments for i, f in iter_frames(path, start, stop)]
+    assert [i for i, _ in parts] == [i for i, _ in full] == list(range(60))
+    assert all(np.array_equal(a, b) for (_, a), (_, b) in zip(full, parts, strict=True))
+    # a range that starts between keyframes decodes from the keyframe before it
+    middle = [(i, f) for i, f in iter_frames(path, 33, 37)]
+    assert [i for i, _ in middle] == [33, 34, 35, 36]
+    assert all(np.array_equal(f, full[i][1]) for i, f in middle)
+
+
+@given(n=st.integers(1, 400), min_frames=st.integers(1, 120),
+       keys=st.sets(st.integers(1, 399), max_size=40))
+def test_keyframe_segments_cover_the_video_in_long_enough_ranges(n, min_frames, keys):
+    keyframes = tuple(sorted({0} | {k for k in keys if k < n}))
+    info = MediaInfo(Path("v.mp4"), n, 500.0, 8, 8, True, keyframes=keyframes)
+    segments = keyframe_segments(info, min_frames)
+    assert segments[0][0] == 0 and segments[-1][1] == n
+    assert all(a[1] == b[0] for a, b in pairwise(segments))
+    assert all(start in keyframes for start, _ in segments)
+    if len(segments) > 1:
+        assert all(stop - start >= min_frames for start, stop in segments)
+
+
+def test_segmented_detection_is_the_same_for_any_worker_count(trial_frames, tmp_path):  # noqa: F811
+    """A video cut into keyframe segments gives one table whatever the worker count, with
+    the tags an uncut pass finds. Each segment starts with a full-frame detection; tracked
+    corners converge to the same edge fit from different starts, so cut and uncut passes
+    agree to twice the refinement's tolerance (0.01 px each)."""
+    path = tmp_path / "dorsal.mp4"
+    h, w = trial_frames[0].shape
+    with VideoWriter(path, 500.0, (w, h), keyframe_every=8) as writer:
+        for f in trial_frames:
+            writer.write(np.clip((f.astype(float) - 16) * 255 / 219, 0, 255).astype(np.uint8))
+    segments = keyframe_segments(probe(path), 8)
+    assert len(segments) >= 2
+    cut = DetectOptions(segment_frames=8)
+    one = detect_files([path], cut, jobs=1)
+    two = detect_files([path], cut, jobs=2)
+    whole = detect_files([path], DetectOptions(segment_frames=10_000), jobs=1)
+    full_frame = detect_files([path], DetectOptions(tracking=False), jobs=1)
+    assert one.equals(two)
+    assert len(one) == len(trial_frames) and one.frame.tolist() == list(range(len(trial_frames)))
+    assert one[["frame", "tag_id"]].equals(whole[["frame", "tag_id"]])
+    assert one[["frame", "tag_id"]].equals(full_frame[["frame", "tag_id"]])
+    corners = [f"{a}{i}" for i in range(4) for a in "uv"]
+    starts = [start for start, _ in segments]
+    np.testing.assert_allclose(one.loc[starts, corners], full_frame.loc[starts, corners],
+                               atol=1e-9)
+    np.testing.assert_allclose(one[corners].to_numpy(), whole[corners].to_numpy(), atol=0.02)
+
+
+@pytest.mark.parametrize("stop", [0, 1])
+def test_an_image_is_one_frame_zero(tmp_path, stop):
+    import cv2
+
+    path = tmp_path / "a.png"
+    cv2.imwrite(str(path), np.zeros((8, 8), np.uint8))
+    assert keyframe_segments(probe(path), 5) == [(0, 1)]
+    assert [i for i, _ in iter_frames(path, 0, stop)] == list(range(stop))
