@@ -47,3 +47,15 @@ def test_shipped_pipeline_configs_load(tmp_path):
     assert [(t.name, t.gap_length_m, t.individual) for t in cfg.trials] == [
         ("A1-001", 0.04, "A1"), ("A2-001", math.inf, "A2")]
     assert cfg.calibration["images"] == "calibration/{camera}.png"
+
+
+def test_detection_workers_do_not_import_pandas():
+    """Spawned detection workers import gaptrack.tags.scan; pandas would triple their
+    start-up time."""
+    import subprocess
+    import sys
+
+    code = "import sys, gaptrack.tags.scan; print('pandas' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == "False"

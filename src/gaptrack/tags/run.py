@@ -6,58 +6,29 @@ work is a file, or a segment of a long video: videos are split at keyframes into
 segments of at least ``DetectOptions.segment_frames`` frames
 (:func:`gaptrack.io.media.keyframe_segments`), each tracked from its own first frame, so
 three cameras' videos share two cores evenly. The split depends only on the files, so
-the table is the same for any number of workers. The hot loop keeps plain arrays; the
-table is built once at the end.
+the table is the same for any number of workers. The hot loop (:mod:`gaptrack.tags.scan`)
+keeps plain arrays; the table is built once at the end.
 """
 
 from __future__ import annotations
 
 import os
-from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from gaptrack.errors import ConfigError, InputError
-from gaptrack.io.media import (
-    is_image,
-    iter_frames,
-    keyframe_segments,
-    probe,
-    set_decode_threads,
-)
+from gaptrack.io.media import keyframe_segments, probe, set_decode_threads
 from gaptrack.io.tables import DETECTIONS
-from gaptrack.tags.codebook import Codebook
-from gaptrack.tags.detect import detect
-from gaptrack.tags.track import track
+from gaptrack.tags.scan import DetectOptions, detect_segment
 from gaptrack.workers import report, run_in_pool
+
+__all__ = ["DetectOptions", "camera_name", "detect_files", "read_id_file"]
 
 Progress = Callable[[int, int], None]
 """``progress(frames_done, frames_total)`` across all inputs."""
-
-_REPORT_EVERY = 10
-
-
-@dataclass(frozen=True)
-class DetectOptions:
-    """Detector settings shared by every frame of a run (see :func:`detect`)."""
-
-    list_name: str = "master"
-    ids: tuple[int, ...] | None = None
-    threshold: float | None = None
-    min_side_px: float = 10.0
-    tracking: bool = True
-    """Videos: search near known tags between full-frame detections (``track``)."""
-    segment_frames: int = 200
-    """Videos are processed in keyframe-aligned segments of at least this many frames."""
-
-    def codebook(self) -> Codebook:
-        if self.ids is not None:
-            return Codebook(self.ids, name="--ids")
-        return Codebook.named(self.list_name)
 
 
 def read_id_file(path: str | Path) -> tuple[int, ...]:
@@ -81,45 +52,6 @@ def read_id_file(path: str | Path) -> tuple[int, ...]:
 def camera_name(path: str | Path) -> str:
     """Camera of a media file: its file name without the extension (``dorsal1.mp4``)."""
     return Path(path).stem
-
-
-def _detect_file(path: str, options: DetectOptions, segment: tuple[int, int],
-                 tick: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
-    """Detect the frames ``[start, stop)`` of one file; returns column arrays (no pandas
-    in the loop).
-
-    Frames keep the indices :func:`iter_frames` gives them (a video's timestamps), so
-    detections after dropped frames land on their true frame numbers. ``tick(frames)``
-    reports progress along the way.
-    """
-    book = options.codebook()
-    frames, ids, corners, hamming, quality = [], [], [], [], []
-    done = 0
-    kwargs = {"codebook": book, "threshold": options.threshold,
-              "min_side_px": options.min_side_px}
-    if options.tracking and not is_image(path):
-        indices: deque[int] = deque()  # of the frames handed to track, not yet returned
-        frames_in = (indices.append(i) or f for i, f in iter_frames(path, *segment))
-        per_frame = ((indices.popleft(), found) for found in track(frames_in, **kwargs))
-    else:
-        per_frame = ((index, detect(frame, **kwargs))
-                     for index, frame in iter_frames(path, *segment))
-    for index, found in per_frame:
-        for det in found:
-            frames.append(index)
-            ids.append(det.tag_id)
-            corners.append(det.corners)
-            hamming.append(det.hamming)
-            quality.append(det.quality)
-        done += 1
-        if tick is not None and done % _REPORT_EVERY == 0:
-            tick(_REPORT_EVERY)
-    if tick is not None and done % _REPORT_EVERY:
-        tick(done % _REPORT_EVERY)
-    return {"frame": np.asarray(frames, dtype=np.int64), "tag_id": np.asarray(ids, dtype=np.int64),
-            "corners": np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2),
-            "hamming": np.asarray(hamming, dtype=np.int64),
-            "quality": np.asarray(quality, dtype=np.float64), "n_frames": np.array(done)}
 
 
 def _joined(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
@@ -190,7 +122,7 @@ def detect_files(paths: Sequence[str | Path], options: DetectOptions | None = No
         previous = set_decode_threads(0 if cores > 1 else 1)
         try:
             for k, (path, segment) in enumerate(units):
-                parts[k] = _detect_file(path, options, segment)
+                parts[k] = detect_segment(path, options, segment)
                 done += int(parts[k]["n_frames"])
                 if progress:
                     progress(done, total)
@@ -204,7 +136,7 @@ def detect_files(paths: Sequence[str | Path], options: DetectOptions | None = No
                 progress(min(done, total), total)
 
         calls = [(path, options, segment, report) for path, segment in units]
-        for k, cols in run_in_pool(_detect_file, calls, jobs, frames_done):
+        for k, cols in run_in_pool(detect_segment, calls, jobs, frames_done):
             if isinstance(cols, BaseException):
                 raise cols  # a worker's error, e.g. an unreadable file
             parts[k] = cols
