@@ -89,6 +89,27 @@ def test_empty_stretches_are_searched_sparsely_with_full_frame_results(trial_fra
     assert len(searches) == 12 + 10 + 7
 
 
+def test_no_periodic_search_while_every_listed_id_is_tracked(trial_frames, monkeypatch):
+    """With a code list of the one tag in view, only the first frame is searched in full;
+    with the master list one frame in every ``redetect_every`` is."""
+    import importlib
+
+    from gaptrack.tags.codebook import Codebook
+
+    module = importlib.import_module("gaptrack.tags.track")
+    searches = []
+    real = module._detect_grey
+    monkeypatch.setattr(module, "_detect_grey", lambda *a: searches.append(1) or real(*a))
+    own = list(track(trial_frames, codebook=Codebook([ANIMAL.body.tag_id]), redetect_every=5))
+    assert len(searches) == 1
+    searches.clear()
+    master = list(track(trial_frames, redetect_every=5))
+    assert len(searches) == len(range(0, len(trial_frames), 5))
+    for a, b in zip(master, own, strict=True):
+        assert [d.tag_id for d in a] == [d.tag_id for d in b] == [ANIMAL.body.tag_id]
+        np.testing.assert_allclose(b[0].corners, a[0].corners, atol=0.02)
+
+
 @pytest.mark.parametrize("kwargs", [{"redetect_every": 0}, {"redetect_every": 2.5},
                                     {"empty_every": 0},
                                     {"window_scale": 0.0}, {"min_side_px": -1}])

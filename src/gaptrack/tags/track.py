@@ -1,7 +1,8 @@
 """Video tag tracking: full-frame detection, then only near the tags already found.
 
 :func:`track` runs :func:`gaptrack.tags.detect.detect` on the first frame, every
-``redetect_every`` frames, and on any frame where a tracked tag is not found again. On
+``redetect_every`` frames (unless every ID of the code list is already tracked), and on
+any frame where a tracked tag is not found again. On
 the other frames each tag's quad is predicted from its last refined corners moved by its
 last frame-to-frame displacement (constant velocity), and refined and decoded directly
 from there: no thresholding or contour search. A tag whose predicted quad does not
@@ -75,7 +76,9 @@ def track(
         IDs in use, or the name of a standard list.
     redetect_every : int
         A full-frame detection runs on frames ``0, N, 2N, ...`` (and whenever a tracked
-        tag is lost), so tags entering the view are picked up within ``N`` frames.
+        tag is lost), so tags entering the view are picked up within ``N`` frames. While
+        every ID of the code list is being tracked it is skipped: the only tags it could
+        add are second copies of tracked IDs.
     empty_every : int
         Once ``K`` consecutive frames searched in full showed no tag (before the animal
         enters the view, after it left), only every ``K``-th frame is searched until a tag
@@ -119,6 +122,7 @@ def _track(
     options: tuple
 ) -> Iterator[list[Detection]]:
     align = max(_search_scale(options[2]), 1)
+    n_ids = len(options[0].ids)
     last: dict[int, Detection] = {}  # tracked tags: their detection in the last frame
     steps: dict[int, NDArray[np.float64]] = {}  # their last frame-to-frame displacement
     levels: _Levels | None = None
@@ -130,7 +134,7 @@ def _track(
             skipped.append(frame)
             continue
         found: list[Detection] | None = None
-        if levels is not None and since < every and last:
+        if levels is not None and last and (since < every or len(last) == n_ids):
             found = _follow(frame, last, steps, window_scale, align, options, levels)
         if found is None:
             found, levels = _detect_grey(to_grey(frame), *options)
