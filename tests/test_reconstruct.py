@@ -124,3 +124,31 @@ def test_body_pose_fuses_several_tags():
     assert np.linalg.norm(both.p - p) < 1e-3 and np.linalg.norm(front.p - p) < 1e-3
     # two tags constrain the body better than one
     assert np.all(both.sd_angles_rad <= front.sd_angles_rad)
+
+
+def test_a_single_tag_body_pose_is_the_tag_pose_moved_by_its_placement():
+    """Fitting the body to one tag's corners is the tag's own fit in another model frame:
+    taking the moved tag pose without refitting (``refine=False``) gives the refitted pose,
+    residuals and uncertainty."""
+    from gaptrack.config import load_config
+    from gaptrack.reconstruct import Sighting, estimate_pose
+    from gaptrack.synth.presets import ROBOT
+
+    cams = {c.name: c for c in ROBOT.cameras()}
+    tag = load_config("pipelines/tailed-robot.toml").body.tags[1]
+    R, p = euler_to_matrix(0.3, -0.15, 0.1), np.array([0.05, 0.01, 0.03])
+    rng = np.random.default_rng(5)
+    uv = {n: c.project(p + tag.corners() @ R.T) + rng.normal(0, 0.1, (4, 2))
+          for n, c in cams.items()}
+    tag_pose = estimate_tag_pose(cams, uv, tag.size_m)
+    moved_R = tag_pose.R @ tag.R.T
+    start = (moved_R, tag_pose.p - moved_R @ tag.centre)
+    sightings = [Sighting(n, tag.corners(), c) for n, c in uv.items()]
+    refit = estimate_pose(cams, sightings, initial=start)
+    taken = estimate_pose(cams, sightings, initial=start, refine=False)
+    np.testing.assert_allclose(taken.p, p, atol=2e-3)
+    np.testing.assert_allclose(taken.R, refit.R, atol=1e-7)
+    np.testing.assert_allclose(taken.p, refit.p, atol=1e-9)
+    assert taken.reproj_rms_px == pytest.approx(refit.reproj_rms_px, rel=1e-6)
+    np.testing.assert_allclose(taken.sd_position_m, refit.sd_position_m, rtol=1e-4)
+    np.testing.assert_allclose(taken.sd_angles_rad, refit.sd_angles_rad, rtol=1e-4)

@@ -113,7 +113,8 @@ def _pnp_square(camera: Camera, model: NDArray, uv: NDArray) -> tuple[NDArray, N
 
 def estimate_pose(cameras: Mapping[str, Camera], sightings: Sequence[Sighting], *,
                   corner_sigma_px: float = 0.1,
-                  initial: tuple[NDArray, NDArray] | None = None) -> TagPose:
+                  initial: tuple[NDArray, NDArray] | None = None,
+                  refine: bool = True) -> TagPose:
     """Pose of a rigid object from its model points seen in one or more cameras.
 
     Parameters
@@ -129,6 +130,9 @@ def estimate_pose(cameras: Mapping[str, Camera], sightings: Sequence[Sighting], 
     initial : (R, p), optional
         A starting pose (e.g. from a tag already fitted to the same corners); default:
         triangulation and a rigid fit, or PnP for one camera.
+    refine : bool
+        False when ``initial`` is already the optimum (the same points fitted in another
+        model frame): only its residuals and uncertainty are computed.
     """
     missing = sorted({s.camera for s in sightings if s.camera not in cameras})
     if missing:
@@ -159,15 +163,19 @@ def estimate_pose(cameras: Mapping[str, Camera], sightings: Sequence[Sighting], 
         res = stacked(x + np.vstack([np.zeros(6), step * np.eye(6)]))
         return ((res[1:] - res[0]) / step).T
 
-    fit = least_squares(lambda x: stacked(x[None])[0], np.zeros(6), jac=jacobian,
-                        method="lm", x_scale=np.r_[[0.01] * 3, [scale] * 3])
-    R = R0 @ Rotation.from_rotvec(fit.x[:3]).as_matrix()
-    p = p0 + fit.x[3:]
-    res = fit.fun
+    if refine:
+        fit = least_squares(lambda x: stacked(x[None])[0], np.zeros(6), jac=jacobian,
+                            method="lm", x_scale=np.r_[[0.01] * 3, [scale] * 3])
+        x, res, jac = fit.x, fit.fun, fit.jac
+    else:
+        x = np.zeros(6)
+        res, jac = stacked(x[None])[0], jacobian(x)
+    R = R0 @ Rotation.from_rotvec(x[:3]).as_matrix()
+    p = p0 + x[3:]
     dof = res.size - 6
     sigma2 = max(float(res @ res) / dof if dof > 0 else 0.0, corner_sigma_px**2)
     try:
-        cov = sigma2 * np.linalg.inv(fit.jac.T @ fit.jac)
+        cov = sigma2 * np.linalg.inv(jac.T @ jac)
     except np.linalg.LinAlgError:
         cov = np.full((6, 6), np.inf)
     return TagPose(R, p, len(names), float(np.sqrt(np.mean(res**2))),

@@ -167,16 +167,19 @@ def estimate_poses(detections: pd.DataFrame, by_camera: Mapping[str, Path],
             sightings += [Sighting(c, tag.corners(), uv) for c, uv in obs.items()]
         bpose = None
         if sightings:
-            # one tag seen: the body pose is that tag's pose moved by its placement
+            # one tag seen: the body pose is that tag's pose moved by its placement, and
+            # when only that tag's corners were seen it is already the body's optimum
             seen_tags = [(t, tp) for t, tp in zip(body.tags, poses, strict=True)
                          if tp is not None]
+            observed = sum(1 for t in body.tags if in_frame.get(t.tag_id))
             start = None
             if len(seen_tags) == 1:
                 tag, tp = seen_tags[0]
                 R = tp.R @ tag.R.T
                 start = (R, tp.p - R @ tag.centre)
             try:
-                bpose = estimate_pose(calibrated, sightings, initial=start)
+                bpose = estimate_pose(calibrated, sightings, initial=start,
+                                      refine=start is None or observed > 1)
             except GeometryError as err:
                 warnings.append(f"frame {f}, body: {err.message}")
         n_tags = sum(1 for t in body.tags if any(v is not None for v in
