@@ -64,17 +64,28 @@ def _render(preset, names_frames: list[tuple[str, int]], out: Path, jobs: int) -
 
 
 def _decode(path: Path) -> int:
+    """Decode with gaptrack's reader (the stored luma plane, FFmpeg's threads)."""
     return sum(1 for _ in iter_frames(path))
 
 
-def _decode_all(videos: list[Path], jobs: int) -> float:
+def _decode_opencv(path: Path) -> int:
+    """Decode with OpenCV's VideoCapture (BGR frames), as OpenCV-based tools do."""
+    import cv2
+
+    capture, n = cv2.VideoCapture(str(path)), 0
+    while capture.read()[0]:
+        n += 1
+    return n
+
+
+def _decode_all(decode, videos: list[Path], jobs: int) -> float:
     t0 = time.perf_counter()
     if jobs <= 1:
         for v in videos:
-            _decode(v)
+            decode(v)
     else:
         with ProcessPoolExecutor(min(jobs, len(videos))) as pool:
-            list(pool.map(_decode, videos))
+            list(pool.map(decode, videos))
     return time.perf_counter() - t0
 
 
@@ -93,24 +104,31 @@ def end_to_end(base: Path, frames: int, jobs: int, repeats: int = 3) -> str:
     calib_s, _ = _reconstruct(config, base / "e2e-calib", None, jobs, recording=False)
     calibration = base / "e2e-calib" / "calibration.parquet"
     videos = sorted((session / "trials" / "robot").glob("*.mp4"))
-    decode, decode_seq, full, no_rec = [], [], [], []
-    for _ in range(repeats):
-        decode.append(_decode_all(videos, jobs))
-        full.append(_reconstruct(config, base / "e2e-out", calibration, jobs)[0])
-        decode_seq.append(_decode_all(videos, 1))
-        no_rec.append(_reconstruct(config, base / "e2e-out", calibration, jobs, False)[0])
-    d, ds = float(np.median(decode)), float(np.median(decode_seq))
-    f, n = float(np.median(full)), float(np.median(no_rec))
+    runs: dict[str, list[float]] = {}
+    for _ in range(repeats):  # interleaved, so drifts in machine load hit every row alike
+        for name, decode, workers in (("ours", _decode, jobs), ("ours1", _decode, 1),
+                                      ("cv", _decode_opencv, jobs), ("cv1", _decode_opencv, 1)):
+            runs.setdefault(name, []).append(_decode_all(decode, videos, workers))
+        runs.setdefault("full", []).append(
+            _reconstruct(config, base / "e2e-out", calibration, jobs)[0])
+        runs.setdefault("norec", []).append(
+            _reconstruct(config, base / "e2e-out", calibration, jobs, False)[0])
+    t = {k: float(np.median(v)) for k, v in runs.items()}
+    ours, cv = min(t["ours"], t["ours1"]), min(t["cv"], t["cv1"])
+    rows = [(f"decode only, gaptrack's reader (luma), {jobs} workers", t["ours"]),
+            ("decode only, gaptrack's reader (luma), one process", t["ours1"]),
+            (f"decode only, OpenCV VideoCapture (BGR), {jobs} workers", t["cv"]),
+            ("decode only, OpenCV VideoCapture (BGR), one process", t["cv1"]),
+            ("**reconstruct, with recording**", t["full"]),
+            ("reconstruct, --no-recording", t["norec"])]
     return "\n".join([
         f"Robot trial, 3 cameras x {frames} frames, 1920x1080, jobs={jobs}, "
-        f"{repeats} alternating repeats, medians:",
+        f"{repeats} interleaved repeats, medians; each ratio is against the faster way of "
+        "decoding with that reader:",
         "",
-        "| | s | vs decode (same workers) | vs decode (one process) |",
+        "| | s | vs decode, gaptrack's reader | vs decode, OpenCV |",
         "|---|---|---|---|",
-        f"| decode only, {jobs} workers | {d:.1f} | 1.00x | {d / ds:.2f}x |",
-        f"| decode only, one process | {ds:.1f} | {ds / d:.2f}x | 1.00x |",
-        f"| reconstruct, with recording | {f:.1f} | **{f / d:.2f}x** | {f / ds:.2f}x |",
-        f"| reconstruct, --no-recording | {n:.1f} | {n / d:.2f}x | {n / ds:.2f}x |",
+        *[f"| {name} | {sec:.2f} | {sec / ours:.2f}x | {sec / cv:.2f}x |" for name, sec in rows],
         "",
         f"(Calibration from the Lego-grid images, once per session: {calib_s:.1f} s.)"])
 
