@@ -97,6 +97,8 @@ def _write(folder: Path, text: str, name: str = "session.toml") -> Path:
     ("yaw_deg = 0.0", 'yaw_deg = "north"', "yaw_deg", r"track\.yaw_deg must be a number"),
     ("origin_m = [0.0, 0.0, 0.0]", "origin_m = [0.0, 0.0]", "origin_m", r"track\.origin_m"),
     ('codebook = "master"', 'codebook = "mastr"', "codebook", r"session\.codebook"),
+    ('codebook = "master"', 'codebook = "master"\nmin_tag_side_px = 0', "min_tag",
+     r"session\.min_tag_side_px must be a positive number"),
     ("size_m = 0.02", 'size_m = "big"', "size_m", r"body\.tags\[0\]\.size_m"),
     ("id = 2615\n", "", "[[body.tags]]", r"missing key body\.tags\[0\]\.id"),
     ("id = 2615", "id = 2615.5", "id =", r"body\.tags\[0\]\.id must be an integer"),

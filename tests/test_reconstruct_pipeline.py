@@ -128,6 +128,24 @@ def test_frame_offsets_and_different_lengths(animal_short):
     assert any("different numbers of trial frames" in w for w in unsynced.warnings)
 
 
+def test_a_larger_smallest_tag_side_finds_the_same_tags(animal_short):
+    """``session.min_tag_side_px = 24`` (the sample's tags show 31 px or more) searches
+    at half resolution and finds every tag the default finds, at the same corners."""
+    from gaptrack.reconstruct.run import detection_options
+
+    cfg, cameras, videos = animal_short
+    fast = dataclasses.replace(cfg, min_tag_side_px=24.0)
+    assert detection_options(fast).min_side_px == 24.0
+    default = reconstruct_trial(videos, cameras, cfg, jobs=1)
+    searched_small = reconstruct_trial(videos, cameras, fast, jobs=1)
+    keys = ["camera", "frame", "tag_id"]
+    assert len(default.detections) > 70
+    assert searched_small.detections[keys].equals(default.detections[keys])
+    corners = [f"{a}{i}" for i in range(4) for a in "uv"]
+    np.testing.assert_allclose(searched_small.detections[corners],
+                               default.detections[corners], atol=0.02)
+
+
 def test_hard_inputs(animal_short, tmp_path):
     cfg, cameras, videos = animal_short
     renamed = tmp_path / "topcam.mp4"

@@ -7,6 +7,7 @@
     cameras = ["dorsal1", "dorsal2", "lateral"]
     frame_offsets = { lateral = 2 }   # frame f of that video shows trial frame f - 2
     codebook = "master"               # list to decode tags with (or the body's IDs)
+    min_tag_side_px = 10.0            # smallest tag side to search for (see below)
 
     [track]                 # the track frame in the calibration frame
     origin_m = [0.10, 0.12, 0.0]      # near edge, centreline, surface height
@@ -33,6 +34,12 @@
 the pattern matches), ``gap_length_m`` (a number or ``inf``; an empty cell takes the
 ``[trials]`` default) and optionally ``individual``; other columns are ignored. Trial names
 must be unique across ``[[trial]]`` and the folders.
+
+``session.min_tag_side_px`` is the smallest side, in pixels, a tag shows in any camera.
+Smaller quads are not searched for; from 24 px the full-frame search runs on a
+half-resolution image (from 48 px a quarter), which makes it several times faster. Set it
+to about half the smallest side your tags show: a tag seen at a steep angle looks
+narrower.
 
 Errors read ``file:line: message`` and name the key (a key that is absent: the line of its
 table). A malformed per-trial value (gap length, individual, in ``[[trial]]`` or the CSV)
@@ -109,6 +116,7 @@ class PipelineConfig:
     body: RigidBody
     frame_offsets: dict[str, int] = field(default_factory=dict)
     codebook: str | None = None
+    min_tag_side_px: float = 10.0
     trials: tuple[TrialEntry, ...] = ()
     calibration: Mapping = field(default_factory=dict)
     classify: Mapping = field(default_factory=dict)
@@ -282,6 +290,7 @@ def _parse(data: Mapping, src: _Source) -> PipelineConfig:
         raise src.error(f"session.codebook must be one of {', '.join(LIST_NAMES)} "
                         f"(got {codebook!r})", "session.codebook",
                         hint="or leave it out to decode only the body's tag IDs")
+    min_side = _number(session, "min_tag_side_px", "session.", src, 10.0)
     track = _table(data, "track", src)
     origin = track.get("origin_m", [0.0, 0.0, 0.0])
     if not isinstance(origin, list) or len(origin) != 3 or not all(map(_is_number, origin)):
@@ -303,7 +312,7 @@ def _parse(data: Mapping, src: _Source) -> PipelineConfig:
             raise src.error(f"classify.{key} must be a number (got {value!r})",
                             f"classify.{key}")
     return PipelineConfig(src.path, fps, tuple(cameras), placement, body, dict(offsets),
-                          codebook, _trials(data, src),
+                          codebook, min_side, _trials(data, src),
                           _table(data, "calibration", src, required=False), classify)
 
 

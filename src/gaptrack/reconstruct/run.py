@@ -104,9 +104,10 @@ def _pose_row(frame: int, fps: float, pose: TagPose | None, config: PipelineConf
 
 
 def detection_options(config: PipelineConfig) -> DetectOptions:
-    """Detector options of a config: its code list, or the body's own tag IDs."""
+    """Detector options of a config: its code list (or the body's own tag IDs) and its
+    smallest tag side."""
     ids = tuple(config.body.tag_ids) if config.codebook is None else None
-    return DetectOptions(config.codebook or "master", ids)
+    return DetectOptions(config.codebook or "master", ids, min_side_px=config.min_tag_side_px)
 
 
 def detect_trial(by_camera: Mapping[str, Path], config: PipelineConfig, *,
