@@ -24,6 +24,7 @@ Prints a Markdown report (paste it into docs/benchmarks.md).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -49,6 +50,7 @@ from gaptrack.synth.studio import RenderSettings, simulate_session
 from gaptrack.synth.trial import TrialSpec
 
 SETTINGS = RenderSettings(supersample=2)
+FAST_MIN_SIDE_PX = 24.0  # the e2e trial's tags show 39 px or more
 
 
 def _render(preset, names_frames: list[tuple[str, int]], out: Path, jobs: int) -> Path:
@@ -90,11 +92,15 @@ def _decode_all(decode, videos: list[Path], jobs: int) -> float:
 
 
 def _reconstruct(config: Path, out: Path, calibration: Path | None, jobs: int,
-                 recording: bool = True) -> tuple[float, list]:
+                 recording: bool = True, min_side_px: float | None = None
+                 ) -> tuple[float, list]:
     shutil.rmtree(out, ignore_errors=True)
+    cfg = load_config(config)
+    if min_side_px is not None:
+        cfg = dataclasses.replace(cfg, min_tag_side_px=min_side_px)
     t0 = time.perf_counter()
-    reports = reconstruct_session(load_config(config), out, calibration=calibration,
-                                  jobs=jobs, recording=recording)
+    reports = reconstruct_session(cfg, out, calibration=calibration, jobs=jobs,
+                                  recording=recording)
     return time.perf_counter() - t0, reports
 
 
@@ -113,6 +119,9 @@ def end_to_end(base: Path, frames: int, jobs: int, repeats: int = 3) -> str:
             _reconstruct(config, base / "e2e-out", calibration, jobs)[0])
         runs.setdefault("norec", []).append(
             _reconstruct(config, base / "e2e-out", calibration, jobs, False)[0])
+        runs.setdefault("min24", []).append(
+            _reconstruct(config, base / "e2e-out24", calibration, jobs,
+                         min_side_px=FAST_MIN_SIDE_PX)[0])
     t = {k: float(np.median(v)) for k, v in runs.items()}
     ours, cv = min(t["ours"], t["ours1"]), min(t["cv"], t["cv1"])
     rows = [(f"decode only, gaptrack's reader (luma), {jobs} workers", t["ours"]),
@@ -120,7 +129,10 @@ def end_to_end(base: Path, frames: int, jobs: int, repeats: int = 3) -> str:
             (f"decode only, OpenCV VideoCapture (BGR), {jobs} workers", t["cv"]),
             ("decode only, OpenCV VideoCapture (BGR), one process", t["cv1"]),
             ("**reconstruct, with recording**", t["full"]),
-            ("reconstruct, --no-recording", t["norec"])]
+            ("reconstruct, --no-recording", t["norec"]),
+            (f"reconstruct, with recording, session.min_tag_side_px = {FAST_MIN_SIDE_PX:g}",
+             t["min24"])]
+    sides = _tag_sides(base / "e2e-out" / "robot" / "detections.parquet")
     return "\n".join([
         f"Robot trial, 3 cameras x {frames} frames, 1920x1080, jobs={jobs}, "
         f"{repeats} interleaved repeats, medians; each ratio is against the faster way of "
@@ -130,7 +142,16 @@ def end_to_end(base: Path, frames: int, jobs: int, repeats: int = 3) -> str:
         "|---|---|---|---|",
         *[f"| {name} | {sec:.2f} | {sec / ours:.2f}x | {sec / cv:.2f}x |" for name, sec in rows],
         "",
+        f"Tag sides in this trial: {sides.min():.0f} to {sides.max():.0f} px, so the "
+        f"last row finds the same tags; the default searches down to 10 px.",
+        "",
         f"(Calibration from the Lego-grid images, once per session: {calib_s:.1f} s.)"])
+
+
+def _tag_sides(detections: Path) -> np.ndarray:
+    table = pq.read_table(detections).to_pandas()
+    corners = table[[f"{a}{i}" for i in range(4) for a in "uv"]].to_numpy().reshape(-1, 4, 2)
+    return np.linalg.norm(corners - np.roll(corners, -1, axis=1), axis=2)
 
 
 def _spin(n: int) -> int:
