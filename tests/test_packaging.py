@@ -5,6 +5,8 @@ from __future__ import annotations
 import tomllib
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -49,13 +51,18 @@ def test_shipped_pipeline_configs_load(tmp_path):
     assert cfg.calibration["images"] == "calibration/{camera}.png"
 
 
-def test_detection_workers_do_not_import_pandas():
-    """Spawned detection workers import gaptrack.tags.scan; pandas would triple their
-    start-up time."""
+@pytest.mark.parametrize(("module", "heavy"), [
+    ("gaptrack.tags.scan", "pandas"),  # detection workers
+    ("gaptrack.session.stages", "matplotlib"),  # session workers
+    ("gaptrack.cli", "matplotlib"),
+])
+def test_start_up_modules_do_not_import_what_they_do_not_use(module, heavy):
+    """Every spawned worker and every command imports one of these modules; each heavy
+    library would add a third of a second or more to each start-up."""
     import subprocess
     import sys
 
-    code = "import sys, gaptrack.tags.scan; print('pandas' in sys.modules)"
+    code = f"import sys, {module}; print({heavy!r} in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True)
     assert out.stdout.strip() == "False"

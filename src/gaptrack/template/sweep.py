@@ -24,17 +24,19 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
-from matplotlib import colormaps
-from matplotlib.figure import Figure
 from numpy.typing import ArrayLike, NDArray
 
 from gaptrack.errors import ConfigError
 from gaptrack.io.atomic import write_atomic
 from gaptrack.template.model import PRESETS, TemplateBody, _body, max_gap, simulate
 from gaptrack.template.model import G as _G
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 _ANIMAL_AXES = (np.linspace(-10, 40, 51), np.linspace(-400, 100, 51), 12.0)
 _ROBOT_AXES = (np.linspace(-10, 20, 31), np.linspace(-200, 200, 41), 1.0)
@@ -44,7 +46,6 @@ FIGURE6_AXES: dict[str, tuple[NDArray[np.float64], NDArray[np.float64], float]] 
 }
 FIGURE6_FR = np.round(np.linspace(0.1, 5.0, 50), 10)
 PLOT_SUFFIXES = (".png", ".pdf")
-_CMAP = colormaps["viridis"].with_extremes(bad="0.8")
 
 
 @dataclass(frozen=True)
@@ -210,6 +211,10 @@ def sweep_figure(
     at 1 body length (the paper's finite gap), approach speed on the top axis; cells with
     ``d = inf`` (head still above the surface at ``t_max``) are masked (grey).
     """
+    from matplotlib import colormaps  # here: matplotlib costs every import 0.3 s
+    from matplotlib.figure import Figure
+
+    cmap = colormaps["viridis"].with_extremes(bad="0.8")
     if beta0 is None:
         typical = FIGURE6_AXES.get(result.name)
         beta0 = np.radians(typical[2]) if typical else float(np.median(result.beta0))
@@ -228,7 +233,7 @@ def sweep_figure(
          f"β0 = {np.degrees(result.beta0[k_beta]):.0f} deg"),
     ]
     for ax, (c, y, ylabel, title) in zip(axes, panels, strict=True):
-        mesh = ax.pcolormesh(result.fr, y, c, shading="nearest", cmap=_CMAP, vmin=vmin,
+        mesh = ax.pcolormesh(result.fr, y, c, shading="nearest", cmap=cmap, vmin=vmin,
                              vmax=vmax)
         if min(c.shape) > 1 and c.min() < 1 < c.max():
             ax.contour(result.fr, y, c, levels=[1.0], colors="white", linewidths=1.2)
