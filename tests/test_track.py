@@ -82,11 +82,33 @@ def test_empty_stretches_are_searched_sparsely_with_full_frame_results(trial_fra
     for a, b in zip(full, out, strict=True):
         for da, db in zip(a, b, strict=True):
             np.testing.assert_allclose(db.corners, da.corners, atol=0.01)
-    # full searches: the first 4 frames of each blank stretch, then every 4th frame; the
-    # search that finds the tag again plus the 3 frames skipped before it; the 2 frames
-    # skipped at the end. Stretches 20, 12, 10: 4+4+1+3, 4+2+1+3 and 4+1+2; tag frames
-    # between are tracked
-    assert len(searches) == 12 + 10 + 7
+    # full searches: the first 4 frames of each blank stretch, then every 4th frame, and
+    # the search that finds the tag again (the 3 frames skipped before it are tracked
+    # backwards from there); at the end, the last of the skipped frames. Stretches 20, 12,
+    # 10: 4+4+1, 4+2+1 and 4+1+1; tag frames between are tracked
+    assert len(searches) == 9 + 7 + 6
+
+
+def test_a_tag_entering_among_skipped_frames_is_followed_back_to_its_first_frame(
+        trial_frames, monkeypatch):
+    """Blank frames 0-8, the tag from frame 9: frames 0-3 and 7 are searched (empty),
+    8-10 skipped; frame 11 finds the tag, which is tracked back through 10 and 9; at 8
+    tracking fails, a full search shows nothing, and the results equal full-frame
+    detection in every frame."""
+    import importlib
+
+    module = importlib.import_module("gaptrack.tags.track")
+    blank = np.full_like(trial_frames[0], 128)
+    frames = [blank] * 9 + trial_frames[:6]
+    full = [detect(f) for f in frames]
+    searches = []
+    real = module._detect_grey
+    monkeypatch.setattr(module, "_detect_grey", lambda *a: searches.append(1) or real(*a))
+    out = list(track(frames, empty_every=4))
+    assert [len(d) for d in out] == [len(d) for d in full] == [0] * 9 + [1] * 6
+    for a, b in zip(full[9:], out[9:], strict=True):
+        np.testing.assert_allclose(b[0].corners, a[0].corners, atol=0.01)
+    assert len(searches) == 4 + 1 + 1 + 1
 
 
 def test_no_periodic_search_while_every_listed_id_is_tracked(trial_frames, monkeypatch):

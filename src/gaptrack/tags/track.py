@@ -2,17 +2,17 @@
 
 :func:`track` runs :func:`gaptrack.tags.detect.detect` on the first frame, every
 ``redetect_every`` frames (unless every ID of the code list is already tracked), and on
-any frame where a tracked tag is not found again. On
-the other frames each tag's quad is predicted from its last refined corners moved by its
-last frame-to-frame displacement (constant velocity), and refined and decoded directly
-from there: no thresholding or contour search. A tag whose predicted quad does not
+any frame where a tracked tag is not found again. On the other frames each tag's quad
+is predicted from its last refined corners moved by its last frame-to-frame
+displacement (constant velocity), and refined and decoded directly from there: no
+thresholding or contour search. A tag whose predicted quad does not
 converge or does not decode to a tag (occlusion, a sudden jump) is searched for in a
 square window around its predicted centre, of half-side ``window_scale`` times the
 tag's last side plus the distance it moved last frame; overlapping windows are merged.
 After ``empty_every`` consecutive frames without a tag, only every ``empty_every``-th frame
-is searched, and the frames skipped before a search that finds a tag are searched then
-(results lag the input by up to ``empty_every - 1`` frames): much of a trial video shows
-no animal.
+is searched; when a search finds a tag, it is tracked backwards through the frames
+skipped before it (results lag the input by up to ``empty_every - 1`` frames): much of a
+trial video shows no animal.
 
 The window search is the full-frame detector's candidate search applied to each crop,
 with the noise level and threshold offset of the last full-frame search; the candidates
@@ -82,11 +82,14 @@ def track(
     empty_every : int
         Once ``K`` consecutive frames searched in full showed no tag (before the animal
         enters the view, after it left), only every ``K``-th frame is searched until a tag
-        is found; the frames skipped before that search are then searched too, so every
-        frame's result is still the full-frame detector's. Only a tag that appears in an
-        empty stretch for fewer than ``K`` frames between two searches can be missed (a
-        tag flickering in and out, e.g. behind a leg, never starts an empty stretch). The
-        results then lag the input by up to ``K - 1`` frames (held in memory).
+        is found. The tags it finds are then followed backwards through the skipped
+        frames, as forwards (a full-frame search where one is lost), until a frame shows
+        no tag; at the end of the sequence its last frame is searched and followed back
+        the same way. So every frame's result is still the full-frame detector's, except
+        for a tag seen in an empty stretch only for fewer than ``K`` frames before a
+        frame without it (a tag flickering in and out, e.g. behind a leg, never starts an
+        empty stretch). The results lag the input by up to ``K - 1`` frames (held in
+        memory).
     window_scale : float
         Half-side of a search window in units of the tag's last side (plus its last
         frame-to-frame displacement and a fixed margin).
@@ -140,7 +143,7 @@ def _track(
             found, levels = _detect_grey(to_grey(frame), *options)
             since = 0
         # a tag appeared: the skipped frames may show it already
-        yield from ([_detect_grey(to_grey(f), *options)[0] if found else [] for f in skipped])
+        yield from _back_fill(skipped, found, levels, window_scale, align, options)
         skipped.clear()
         empty_run = 0 if found else empty_run + 1
         since += 1
@@ -150,8 +153,41 @@ def _track(
         if len(last) < len(found):
             last = {}  # an ID seen twice: which copy is which is unknown, search full frames
         yield found
-    for frame in skipped:  # the sequence ended in an empty stretch
-        yield _detect_grey(to_grey(frame), *options)[0]
+    if skipped:  # the sequence ended in an empty stretch: search its last frame
+        found, levels = _detect_grey(to_grey(skipped[-1]), *options)
+        yield from _back_fill(skipped[:-1], found, levels, window_scale, align, options)
+        yield found
+
+
+def _back_fill(
+    skipped: list[NDArray], found: list[Detection], levels: _Levels, window_scale: float,
+    align: int, options: tuple
+) -> list[list[Detection]]:
+    """Results of the skipped frames of an empty stretch (oldest first), given the tags
+    ``found`` in the frame after them.
+
+    The tags are followed backwards in time, frame by frame, as forwards (a full-frame
+    search where a tag is lost); once a frame shows no tag, the frames before it show
+    none either (a tag seen only there, for fewer than ``empty_every`` frames, is the
+    documented miss). With an ID seen twice every frame is searched in full.
+    """
+    ahead = {d.tag_id: d for d in found}
+    if len(ahead) < len(found):
+        return [_detect_grey(to_grey(f), *options)[0] for f in skipped]
+    steps = {t: np.zeros(2) for t in ahead}
+    out: list[list[Detection]] = []
+    for frame in reversed(skipped):
+        res = _follow(frame, ahead, steps, window_scale, align, options, levels) if ahead else []
+        if res is None:
+            res, levels = _detect_grey(to_grey(frame), *options)
+        out.append(res)
+        steps = {d.tag_id: d.centre - ahead[d.tag_id].centre if d.tag_id in ahead
+                 else np.zeros(2) for d in res}
+        ahead = {d.tag_id: d for d in res}
+        if len(ahead) < len(res):
+            return [_detect_grey(to_grey(f), *options)[0] for f in skipped[:-len(out)]] \
+                + out[::-1]
+    return out[::-1]
 
 
 def _follow(
