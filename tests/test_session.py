@@ -19,7 +19,7 @@ import pytest
 
 import gaptrack.session.stages as stages
 from gaptrack.config import load_config
-from gaptrack.errors import ConfigError, OutputExistsError
+from gaptrack.errors import ConfigError, OutputError, OutputExistsError
 from gaptrack.session import Manifest, file_digest, reconstruct_session, stage_key
 from gaptrack.session.executor import plan_workers, run_tasks
 from gaptrack.synth.presets import ANIMAL
@@ -433,3 +433,29 @@ def test_jobqueue_cluster_takes_the_config_table():
     assert "#SBATCH -p gaps" in script and "#SBATCH -t 01:30:00" in script
     with pytest.raises(ConfigError, match="cannot start the pbs cluster"):
         _jobqueue_cluster("pbs", {"cores": 1, "memory": "2GB", "no_such_option": 3})
+
+
+def test_a_second_run_on_the_same_folder_fails_at_once(studio, copy):
+    """While one run holds the output folder, another gets one clear OutputError and
+    touches nothing (it would otherwise delete the first run's temporary files); the lock
+    goes with the process that held it."""
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time\nfrom gaptrack.io.atomic import folder_lock\n"
+         f"with folder_lock({str(copy)!r}):\n    print('held', flush=True)\n    time.sleep(60)"],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        partial = copy / "t0" / ".body.parquet.part-x"
+        partial.write_bytes(b"a live writer's file")
+        before = _mtimes(copy)
+        with pytest.raises(OutputError, match=rf"another gaptrack run .*process {holder.pid}"):
+            reconstruct_session(load_config(studio / "session.toml"), copy, jobs=1,
+                                recording=False)
+        assert partial.exists() and _mtimes(copy) == before
+    finally:
+        holder.kill()
+        holder.wait()
+    partial.unlink()
+    reports = reconstruct_session(load_config(studio / "session.toml"), copy, jobs=1,
+                                  recording=False)
+    assert all(r.stages_cached == ALL for r in reports)

@@ -94,10 +94,46 @@ def write_atomic(path: str | Path, writer: Callable[[Path], None], *, force: boo
     return Path(path)
 
 
+@contextmanager
+def folder_lock(folder: str | Path) -> Iterator[None]:
+    """Hold ``folder`` for one run: a second run on it fails at once with an OutputError.
+
+    An advisory lock (``flock``) on ``folder/.gaptrack.lock``, released by the kernel when
+    the process ends however it ends, so a killed run never leaves the folder locked.
+    Only on systems with ``fcntl`` (Linux, macOS); elsewhere nothing is locked.
+    """
+    try:
+        import fcntl
+    except ImportError:  # Windows: no advisory locks on plain files
+        yield
+        return
+    folder = Path(folder)
+    path = folder / ".gaptrack.lock"
+    try:
+        handle = path.open("a+")
+    except OSError as err:
+        raise _write_error(err, path, "cannot create the run lock") from err
+    with handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            owner = handle.read().strip() or "unknown"
+            raise OutputError("another gaptrack run is writing to this folder "
+                              f"(process {owner})", path=folder,
+                              hint="wait for it to finish, or give another output folder") from None
+        handle.seek(0)
+        handle.truncate()
+        handle.write(str(os.getpid()))
+        handle.flush()
+        yield
+
+
 def remove_partials(folder: str | Path) -> list[Path]:
     """Delete the temporary files an interrupted (killed) writer left in ``folder``.
 
-    Only safe when no other process is writing into ``folder``. Returns the files removed.
+    Only safe when no other process is writing into ``folder`` (hold
+    :func:`folder_lock`). Returns the files removed.
     """
     found = sorted(p for p in Path(folder).glob(PARTIAL_GLOB) if p.is_file())
     for path in found:

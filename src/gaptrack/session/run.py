@@ -28,7 +28,7 @@ from gaptrack.calibration.calibrate import calibrate_images, write_calibration
 from gaptrack.calibration.objects import OBJECT_DIR, load_object
 from gaptrack.config import PipelineConfig
 from gaptrack.errors import ConfigError, GaptrackError, InputError
-from gaptrack.io.atomic import check_writable, remove_partials
+from gaptrack.io.atomic import check_writable, folder_lock, remove_partials
 from gaptrack.io.tables import SESSION, TRIAL, read_table, write_table
 from gaptrack.session.cache import (
     PENDING,
@@ -211,37 +211,39 @@ def reconstruct_session(config: PipelineConfig, out: str | Path, *,
     _, inner = plan_workers(jobs, len(names), scheduler)
     options = cluster_options(config) if scheduler in ("slurm", "pbs") else None
     check_writable(out / RUN_LOG, force=True)
-    removed = [p for folder in [out, *(out / n for n in names)] for p in remove_partials(folder)]
-    start = time.perf_counter()
-    with _run_log(out / RUN_LOG):
-        _log.info("run start: gaptrack %s, %d trials, jobs=%s, scheduler=%s, force=%s, "
-                  "recording=%s", __version__, len(names), jobs, scheduler, force, recording)
-        if removed:
-            _log.info("removed %d temporary file(s) of an interrupted run: %s", len(removed),
-                      ", ".join(str(p) for p in removed))
-        try:
-            cal = Path(calibration) if calibration is not None else session_calibration(
-                config, out, force=force)
-        except GaptrackError as err:
-            _log.error("calibration failed: %s", err)
-            raise
-        tasks = [TrialTask(config, t, cal, out / t.name, force, recording, inner)
-                 for t in config.trials]
-        reports: dict[str, TrialReport] = {}
-        try:
-            for report in run_tasks(run_trial, tasks, jobs=jobs, scheduler=scheduler,
-                                    progress=progress, label=lambda t: t.trial.name,
-                                    on_error=_crashed, cluster_options=options):
-                reports[report.trial] = report
-                _log_report(report)
-        except GaptrackError as err:
-            _log.error("run failed: %s", err)
-            raise
-        ordered = [reports[n] for n in names]
-        write_table(session_table(ordered), out / "session.parquet", SESSION, force=True)
-        write_table(_trials_table(config, out, reports), out / "trials.parquet", TRIAL,
-                    force=True)
-        counts = {s: sum(r.status == s for r in ordered) for s in ("ok", "rejected", "error")}
-        _log.info("run end: %d ok, %d rejected, %d error, %.2f s", counts["ok"],
-                  counts["rejected"], counts["error"], time.perf_counter() - start)
+    with folder_lock(out):  # one run per output folder: the clean-up below needs it
+        removed = [p for folder in [out, *(out / n for n in names)]
+                   for p in remove_partials(folder)]
+        start = time.perf_counter()
+        with _run_log(out / RUN_LOG):
+            _log.info("run start: gaptrack %s, %d trials, jobs=%s, scheduler=%s, force=%s, "
+                      "recording=%s", __version__, len(names), jobs, scheduler, force, recording)
+            if removed:
+                _log.info("removed %d temporary file(s) of an interrupted run: %s", len(removed),
+                          ", ".join(str(p) for p in removed))
+            try:
+                cal = Path(calibration) if calibration is not None else session_calibration(
+                    config, out, force=force)
+            except GaptrackError as err:
+                _log.error("calibration failed: %s", err)
+                raise
+            tasks = [TrialTask(config, t, cal, out / t.name, force, recording, inner)
+                     for t in config.trials]
+            reports: dict[str, TrialReport] = {}
+            try:
+                for report in run_tasks(run_trial, tasks, jobs=jobs, scheduler=scheduler,
+                                        progress=progress, label=lambda t: t.trial.name,
+                                        on_error=_crashed, cluster_options=options):
+                    reports[report.trial] = report
+                    _log_report(report)
+            except GaptrackError as err:
+                _log.error("run failed: %s", err)
+                raise
+            ordered = [reports[n] for n in names]
+            write_table(session_table(ordered), out / "session.parquet", SESSION, force=True)
+            write_table(_trials_table(config, out, reports), out / "trials.parquet", TRIAL,
+                        force=True)
+            counts = {s: sum(r.status == s for r in ordered) for s in ("ok", "rejected", "error")}
+            _log.info("run end: %d ok, %d rejected, %d error, %.2f s", counts["ok"],
+                      counts["rejected"], counts["error"], time.perf_counter() - start)
     return ordered
