@@ -5,7 +5,10 @@ Covered elsewhere (not repeated here): a video named after no calibrated camera 
 calibration at another resolution (test_reconstruct_pipeline.test_hard_inputs), the body
 tag never seen (same test), videos of different lengths
 (test_reconstruct_pipeline.test_frame_offsets_and_different_lengths), a header-only MP4
-given to ``detect`` (test_cli.test_detect_bad_inputs_name_the_file).
+given to ``detect`` (test_cli.test_detect_bad_inputs_name_the_file), a video damaged in
+the middle (test_media.test_a_video_corrupt_in_the_middle_is_an_error_naming_the_frame),
+a second run on the same output folder
+(test_session.test_a_second_run_on_the_same_folder_fails_at_once).
 """
 
 from __future__ import annotations

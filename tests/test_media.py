@@ -105,3 +105,21 @@ def test_an_image_is_one_frame_zero(tmp_path, stop):
     cv2.imwrite(str(path), np.zeros((8, 8), np.uint8))
     assert keyframe_segments(probe(path), 5) == [(0, 1)]
     assert [i for i, _ in iter_frames(path, 0, stop)] == list(range(stop))
+
+
+def test_a_video_corrupt_in_the_middle_is_an_error_naming_the_frame(tmp_path):
+    """OpenCV stops quietly at damaged data, which loses the rest of the trial unseen;
+    gaptrack's reader says where decoding failed."""
+    from gaptrack.errors import InputError
+
+    path = tmp_path / "damaged.mp4"
+    _noise_video(path, 60, keyframe_every=10)
+    data = bytearray(path.read_bytes())
+    middle = len(data) // 2
+    data[middle:middle + 20_000] = np.random.default_rng(1).integers(0, 256, 20_000,
+                                                                      dtype=np.uint8).tobytes()
+    path.write_bytes(bytes(data))
+    with pytest.raises(InputError, match=r"cannot be decoded after frame \d+") as info:
+        for _ in iter_frames(path):
+            pass
+    assert str(path) in str(info.value)
