@@ -184,9 +184,9 @@ def _back_fill(
         steps = {d.tag_id: d.centre - ahead[d.tag_id].centre if d.tag_id in ahead
                  else np.zeros(2) for d in res}
         ahead = {d.tag_id: d for d in res}
-        if len(ahead) < len(res):
-            return [_detect_grey(to_grey(f), *options)[0] for f in skipped[:-len(out)]] \
-                + out[::-1]
+        if len(ahead) < len(res):  # an ID seen twice: search the older frames in full
+            older = skipped[:-len(out)]
+            return [_detect_grey(to_grey(f), *options)[0] for f in older] + out[::-1]
     return out[::-1]
 
 
