@@ -123,3 +123,42 @@ def test_a_video_corrupt_in_the_middle_is_an_error_naming_the_frame(tmp_path):
         for _ in iter_frames(path):
             pass
     assert str(path) in str(info.value)
+
+
+@pytest.mark.parametrize(("codec", "pix_fmt", "suffix", "tolerance"), [
+    ("rawvideo", "gray", ".avi", 0.0),  # uncompressed 8-bit mono, as high-speed cameras save
+    ("rawvideo", "bgr24", ".avi", 0.0),  # uncompressed colour: converted to grey by FFmpeg
+    ("png", "rgb24", ".mov", 0.0),
+    ("ffv1", "gray16le", ".mkv", 0.0),  # lossless 16-bit mono: handed over as uint16
+    ("mjpeg", "yuvj420p", ".avi", 2.0),  # full-range luma plane (lossy)
+])
+def test_camera_formats_read_back_as_their_grey_levels(tmp_path, codec, pix_fmt, suffix,
+                                                       tolerance):
+    import av
+
+    rng = np.random.default_rng(2)
+    ramp = np.linspace(10, 245, 64)[None, :] + np.zeros((48, 1))  # the full grey range
+    frames = [np.clip(ramp + rng.normal(0, 3, ramp.shape), 0, 255).astype(np.uint8)
+              for _ in range(5)]
+    deep = pix_fmt == "gray16le"
+    path = tmp_path / f"camera{suffix}"
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream(codec, rate=500)
+        stream.width, stream.height, stream.pix_fmt = 64, 48, pix_fmt
+        stream.bit_rate = 50_000_000  # 100 kB a frame: MJPEG at camera quality
+        for k, frame in enumerate(frames):
+            picture = (av.VideoFrame.from_ndarray(frame.astype(np.uint16) * 257, format=pix_fmt)
+                       if deep else
+                       av.VideoFrame.from_ndarray(frame, format="gray").reformat(format=pix_fmt))
+            picture.pts = k
+            container.mux(stream.encode(picture))
+        container.mux(stream.encode())
+    out = list(iter_frames(path))
+    assert [i for i, _ in out] == list(range(5)) and probe(path).n_frames == 5
+    for (_, got), want in zip(out, frames, strict=True):
+        assert got.shape == (48, 64) and got.dtype == (np.uint16 if deep else np.uint8)
+        levels = got / 257.0 if deep else got.astype(float)
+        if tolerance == 0:
+            np.testing.assert_array_equal(levels, want)
+        else:  # lossy: the grey range is kept (column means along the ramp)
+            assert np.abs(levels.mean(0) - want.mean(0)).max() <= tolerance
