@@ -40,33 +40,37 @@ from datetime import date
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 
-from gaptrack.config import load_config
-from gaptrack.io.media import iter_frames
-from gaptrack.session import reconstruct_session
-from gaptrack.synth.presets import ANIMAL, ROBOT
-from gaptrack.synth.studio import RenderSettings, simulate_session
-from gaptrack.synth.trial import TrialSpec
+# gaptrack is imported inside the functions: gaptrack's spawned worker processes re-import
+# this script's top-level imports (Python's multiprocessing), and a run of the `gaptrack`
+# command does not make its workers import the session, synthesis and table code.
 
-SETTINGS = RenderSettings(supersample=2)
 FAST_MIN_SIDE_PX = 24.0  # the e2e trial's tags show 39 px or more
 
 
-def _render(preset, names_frames: list[tuple[str, int]], out: Path, jobs: int) -> Path:
+def _render(preset_name: str, names_frames: list[tuple[str, int]], out: Path, jobs: int
+            ) -> Path:
+    from gaptrack.synth.presets import ANIMAL, ROBOT
+    from gaptrack.synth.studio import RenderSettings, simulate_session
+    from gaptrack.synth.trial import TrialSpec
+
     if (out / "session.toml").exists():
         return out
+    preset = {"animal": ANIMAL, "robot": ROBOT}[preset_name]
     rng = np.random.default_rng(len(names_frames))
     specs = [(name, TrialSpec(0.8 * preset.body.length_m,
                               preset.speed_m_s * rng.uniform(0.7, 1.2),
                               np.radians(rng.uniform(0, 10)), n_frames=frames,
                               encounter_fraction=0.3, phase=rng.uniform(0, 2 * np.pi)))
              for name, frames in names_frames]
-    return simulate_session(preset, specs, out, settings=SETTINGS, force=True, jobs=jobs)
+    return simulate_session(preset, specs, out, settings=RenderSettings(supersample=2),
+                            force=True, jobs=jobs)
 
 
 def _decode(path: Path) -> int:
     """Decode with gaptrack's reader (the stored luma plane, FFmpeg's threads)."""
+    from gaptrack.io.media import iter_frames
+
     return sum(1 for _ in iter_frames(path))
 
 
@@ -94,6 +98,9 @@ def _decode_all(decode, videos: list[Path], jobs: int) -> float:
 def _reconstruct(config: Path, out: Path, calibration: Path | None, jobs: int,
                  recording: bool = True, min_side_px: float | None = None
                  ) -> tuple[float, list]:
+    from gaptrack.config import load_config
+    from gaptrack.session import reconstruct_session
+
     shutil.rmtree(out, ignore_errors=True)
     cfg = load_config(config)
     if min_side_px is not None:
@@ -105,7 +112,7 @@ def _reconstruct(config: Path, out: Path, calibration: Path | None, jobs: int,
 
 
 def end_to_end(base: Path, frames: int, jobs: int, repeats: int = 3) -> str:
-    session = _render(ROBOT, [("robot", frames)], base / "e2e", jobs)
+    session = _render("robot", [("robot", frames)], base / "e2e", jobs)
     config = session / "session.toml"
     calib_s, _ = _reconstruct(config, base / "e2e-calib", None, jobs, recording=False)
     calibration = base / "e2e-calib" / "calibration.parquet"
@@ -149,6 +156,8 @@ def end_to_end(base: Path, frames: int, jobs: int, repeats: int = 3) -> str:
 
 
 def _tag_sides(detections: Path) -> np.ndarray:
+    import pyarrow.parquet as pq
+
     table = pq.read_table(detections).to_pandas()
     corners = table[[f"{a}{i}" for i in range(4) for a in "uv"]].to_numpy().reshape(-1, 4, 2)
     return np.linalg.norm(corners - np.roll(corners, -1, axis=1), axis=2)
@@ -179,6 +188,8 @@ def machine_ceiling(repeats: int = 3) -> float:
 
 
 def scaling(session: Path, base: Path, repeats: int = 2) -> str:
+    from gaptrack.config import load_config
+
     config = session / "session.toml"
     calibration = base / "scale-calib" / "calibration.parquet"
     if not calibration.exists():
@@ -215,7 +226,7 @@ print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 def memory(base: Path, frames: int, jobs: int) -> str:
     rows = []
     for n in (frames, 4 * frames):
-        session = _render(ROBOT, [("robot", n)], base / f"mem-{n}", jobs)
+        session = _render("robot", [("robot", n)], base / f"mem-{n}", jobs)
         config = session / "session.toml"
         calib = base / f"mem-{n}-calib"
         _reconstruct(config, calib, None, 1, recording=False)
@@ -273,6 +284,11 @@ def _keyed_stages(manifest: Path) -> tuple[str, ...]:
 
 
 def faults(session: Path, base: Path, jobs: int) -> str:
+    import pyarrow.parquet as pq
+
+    from gaptrack.config import load_config
+    from gaptrack.session import reconstruct_session
+
     faulty = base / "faulty"
     injected = _inject_faults(session, faulty)
     config = faulty / "session.toml"
@@ -346,7 +362,7 @@ def main() -> None:
         print("### End to end vs decode\n")
         print(end_to_end(base, args.frames, args.jobs))
     if sections & {"scaling", "faults"}:
-        session = _render(ANIMAL, [(f"t{k:02d}", args.session_frames)
+        session = _render("animal", [(f"t{k:02d}", args.session_frames)
                                    for k in range(args.trials)], base / "scale", args.jobs)
     if "scaling" in sections:
         print("\n### --jobs scaling\n")
