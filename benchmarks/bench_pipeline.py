@@ -81,6 +81,7 @@ def _decode_opencv(path: Path) -> int:
     capture, n = cv2.VideoCapture(str(path)), 0
     while capture.read()[0]:
         n += 1
+    capture.release()
     return n
 
 

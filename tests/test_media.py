@@ -103,7 +103,7 @@ def test_an_image_is_one_frame_zero(tmp_path, stop):
 
     path = tmp_path / "a.png"
     cv2.imwrite(str(path), np.zeros((8, 8), np.uint8))
-    assert keyframe_segments(probe(path), 5) == [(0, 1)]
+    assert keyframe_segments(probe(path), 5) == [(0, None)]  # the whole file
     assert [i for i, _ in iter_frames(path, 0, stop)] == list(range(stop))
 
 
@@ -162,3 +162,74 @@ def test_camera_formats_read_back_as_their_grey_levels(tmp_path, codec, pix_fmt,
             np.testing.assert_array_equal(levels, want)
         else:  # lossy: the grey range is kept (column means along the ramp)
             assert np.abs(levels.mean(0) - want.mean(0)).max() <= tolerance
+
+
+def _encoded(path: Path, frames: list[np.ndarray], codec: str = "libx264",
+             keyframe_every: int = 9) -> None:
+    """Encode grey frames with PyAV into the container that ``path``'s suffix names."""
+    import av
+
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream(codec, rate=500)
+        stream.width, stream.height, stream.pix_fmt = SIZE[0], SIZE[1], "yuv420p"
+        stream.codec_context.gop_size = keyframe_every
+        for k, frame in enumerate(frames):
+            picture = av.VideoFrame.from_ndarray(frame, format="gray")
+            picture.pts = k
+            container.mux(stream.encode(picture))
+        container.mux(stream.encode())
+
+
+@pytest.mark.parametrize("suffix", [".mkv", ".ts", ".mov"])
+def test_segments_are_exact_in_every_container(tmp_path, suffix):
+    """MPEG-TS seeks by bytes and can land after the keyframe asked for: the reader then
+    decodes from the start, so no frame is lost."""
+    rng = np.random.default_rng(3)
+    frames = [rng.integers(0, 256, (SIZE[1], SIZE[0]), dtype=np.uint8) for _ in range(60)]
+    path = tmp_path / f"v{suffix}"
+    _encoded(path, frames)
+    info = probe(path)
+    full = [(i, f.copy()) for i, f in iter_frames(path)]
+    assert [i for i, _ in full] == list(range(60)) and info.n_frames == 60
+    segments = keyframe_segments(info, 9)
+    assert len(segments) >= 3
+    parts = [(i, f.copy()) for a, b in segments for i, f in iter_frames(path, a, b)]
+    assert [i for i, _ in parts] == list(range(60))
+    assert all(np.array_equal(a, b) for (_, a), (_, b) in zip(full, parts, strict=True))
+    assert [i for i, _ in iter_frames(path, 20, 25)] == [20, 21, 22, 23, 24]
+
+
+def test_a_video_without_timestamps_is_read_whole(tmp_path):
+    """A raw H.264 stream has no container timestamps: its frames are counted, and it is
+    one segment, read to its end."""
+    rng = np.random.default_rng(4)
+    frames = [rng.integers(0, 256, (SIZE[1], SIZE[0]), dtype=np.uint8) for _ in range(30)]
+    path = tmp_path / "raw.h264"
+    _encoded(path, frames)
+    info = probe(path)
+    assert info.keyframes == () and info.n_frames == 30
+    assert keyframe_segments(info, 10) == [(0, None)]
+    assert [i for i, _ in iter_frames(path)] == list(range(30))
+    table = detect_files([path], DetectOptions(segment_frames=10), jobs=1)
+    assert table.empty  # noise, no tags; the point is that it ran to the end
+
+
+def test_segment_length_must_be_positive():
+    from gaptrack.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="segment_frames"):
+        DetectOptions(segment_frames=0)
+    with pytest.raises(ConfigError, match="at least one frame"):
+        keyframe_segments(MediaInfo(Path("v.mp4"), 10, 500.0, 8, 8, True, keyframes=(0,)), 0)
+
+
+def test_a_file_given_twice_is_detected_twice(trial_frames, tmp_path):  # noqa: F811
+    path = tmp_path / "dorsal.mp4"
+    h, w = trial_frames[0].shape
+    with VideoWriter(path, 500.0, (w, h), keyframe_every=8) as writer:
+        for f in trial_frames:
+            writer.write(f)
+    once = detect_files([path], DetectOptions(segment_frames=8), jobs=1)
+    twice = detect_files([path, path], DetectOptions(segment_frames=8), jobs=2)
+    assert len(twice) == 2 * len(once) > 0
+    assert twice.iloc[len(once):].reset_index(drop=True).equals(once)

@@ -459,3 +459,17 @@ def test_a_second_run_on_the_same_folder_fails_at_once(studio, copy):
     reports = reconstruct_session(load_config(studio / "session.toml"), copy, jobs=1,
                                   recording=False)
     assert all(r.stages_cached == ALL for r in reports)
+
+
+def test_a_file_system_without_locks_runs_unlocked_and_says_so(studio, copy, monkeypatch):
+    import errno
+    import fcntl
+
+    def no_locks(*args):
+        raise OSError(errno.ENOLCK, "No locks available")
+
+    monkeypatch.setattr(fcntl, "flock", no_locks)
+    reports = reconstruct_session(load_config(studio / "session.toml"), copy, jobs=1,
+                                  recording=False)
+    assert all(r.stages_cached == ALL for r in reports)
+    assert "cannot be locked here" in (copy / "run.log").read_text()

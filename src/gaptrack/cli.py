@@ -132,7 +132,9 @@ def detect(
         Path | None, typer.Option("--ids", help="Text file of the IDs in use (overrides --list).")
     ] = None,
     threshold: Annotated[
-        float | None, typer.Option(help="Manual threshold 0..1 (default: automatic).")
+        float | None, typer.Option(help="Manual threshold 0..1 of the stored grey levels "
+                                   "(H.264 video: 16/255 is black, 235/255 white; "
+                                   "default: automatic).")
     ] = None,
     min_side_px: Annotated[float, typer.Option(help="Smallest tag side to find, px.")] = 10.0,
     jobs: Annotated[int | None, typer.Option(help="Worker processes (default: all cores).")] = (

@@ -95,38 +95,55 @@ def write_atomic(path: str | Path, writer: Callable[[Path], None], *, force: boo
 
 
 @contextmanager
-def folder_lock(folder: str | Path) -> Iterator[None]:
+def folder_lock(folder: str | Path) -> Iterator[bool]:
     """Hold ``folder`` for one run: a second run on it fails at once with an OutputError.
 
-    An advisory lock (``flock``) on ``folder/.gaptrack.lock``, released by the kernel when
-    the process ends however it ends, so a killed run never leaves the folder locked.
-    Only on systems with ``fcntl`` (Linux, macOS); elsewhere nothing is locked.
+    An advisory lock (``flock``) on ``folder/.gaptrack.lock``. The file exists only while a
+    run holds it, and the kernel releases the lock when the process ends however it ends,
+    so a killed run never leaves the folder locked (its file stays, unlocked). Yields
+    whether the folder is locked: False without ``fcntl`` (Windows) or on a file system
+    without locks (some network mounts), where the caller should say so.
     """
     try:
         import fcntl
     except ImportError:  # Windows: no advisory locks on plain files
-        yield
+        yield False
         return
     folder = Path(folder)
     path = folder / ".gaptrack.lock"
-    try:
-        handle = path.open("a+")
-    except OSError as err:
-        raise _write_error(err, path, "cannot create the run lock") from err
-    with handle:
+    while True:
+        try:
+            handle = path.open("a+")
+        except OSError as err:
+            raise _write_error(err, path, "cannot create the run lock") from err
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             handle.seek(0)
             owner = handle.read().strip() or "unknown"
+            handle.close()
             raise OutputError("another gaptrack run is writing to this folder "
                               f"(process {owner})", path=folder,
                               hint="wait for it to finish, or give another output folder") from None
+        except OSError:  # e.g. ENOLCK on a network mount: go on, unlocked
+            handle.close()
+            yield False
+            return
+        try:  # the holder before us may have removed the file after we opened it
+            if os.stat(path).st_ino == os.fstat(handle.fileno()).st_ino:
+                break
+        except FileNotFoundError:
+            pass
+        handle.close()
+    with handle:
         handle.seek(0)
         handle.truncate()
         handle.write(str(os.getpid()))
         handle.flush()
-        yield
+        try:
+            yield True
+        finally:
+            path.unlink(missing_ok=True)  # while still locked: no one else holds this file
 
 
 def remove_partials(folder: str | Path) -> list[Path]:

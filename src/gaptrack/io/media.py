@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from gaptrack.errors import InputError
+from gaptrack.errors import ConfigError, InputError
 from gaptrack.io.atomic import atomic_path
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm", ".webp"}
@@ -77,10 +77,25 @@ class _Clock:
     """Frame index of every stored frame, in presentation order."""
     keyframes: NDArray[np.int64]
     """Frame indices of the keyframes."""
+    keyframe_pts: NDArray[np.int64]
+    """Their presentation timestamps, where a seek lands exactly."""
 
 
 def _clock(path: Path) -> _Clock | None:
-    """Frame timing from the container's timestamps; None when they are unusable."""
+    """Frame timing from the container's timestamps; None when they are unusable.
+
+    Remembered per file version (path, size, modification time): every segment of a video
+    asks for it.
+    """
+    try:
+        stat = path.stat()
+    except OSError:  # missing: the caller's open says so
+        return None
+    return _clock_version(path, stat.st_size, stat.st_mtime_ns)
+
+
+@lru_cache(maxsize=64)
+def _clock_version(path: Path, size: int, mtime_ns: int) -> _Clock | None:
     try:
         with av.open(str(path)) as container:
             stream = container.streams.video[0]
@@ -103,7 +118,8 @@ def _clock(path: Path) -> _Clock | None:
     indices = np.rint((pts - pts[0]) * time_base * fps).astype(np.int64)
     if np.diff(indices).min() <= 0:
         return None
-    return _Clock(fps, int(pts[0]), indices, indices[packets[:, 1] == 1])
+    key = packets[:, 1] == 1
+    return _Clock(fps, int(pts[0]), indices, indices[key], pts[key])
 
 
 def is_image(path: str | Path) -> bool:
@@ -160,7 +176,10 @@ def _probe(path: Path) -> MediaInfo:
             raise InputError("video holds no readable frame (empty, truncated or corrupt)",
                              path=path)
     clock = _clock(path)
-    if clock is None:
+    if clock is None:  # no usable timestamps: frames are counted, one packet each
+        with _open_video(path) as container:
+            n = sum(1 for packet in container.demux(container.streams.video[0])
+                    if packet.size)
         return MediaInfo(path, n, fps, width, height, True)
     n = int(clock.indices[-1]) + 1
     dropped = np.setdiff1d(np.arange(n), clock.indices)
@@ -168,14 +187,19 @@ def _probe(path: Path) -> MediaInfo:
                      tuple(clock.keyframes.tolist()))
 
 
-def keyframe_segments(info: MediaInfo, min_frames: int) -> list[tuple[int, int]]:
+def keyframe_segments(info: MediaInfo, min_frames: int) -> list[tuple[int, int | None]]:
     """Split a video's frames into ranges ``[start, stop)`` that start at keyframes.
 
     Each range holds at least ``min_frames`` frame indices (unless the whole video holds
     fewer), so the ranges can be decoded and processed independently, in parallel, at
     the cost of one seek each. The split depends only on the file, never on how many
-    workers run. An image, or a video without keyframe timestamps, is one range.
+    workers run. An image, or a video without keyframe timestamps, is one range,
+    ``(0, None)``: the whole file.
     """
+    if int(min_frames) != min_frames or min_frames < 1:
+        raise ConfigError(f"segments need at least one frame (got {min_frames})")
+    if not info.keyframes:
+        return [(0, None)]
     starts = [0]
     for k in info.keyframes:
         if k - starts[-1] >= min_frames and info.n_frames - k >= min_frames:
@@ -261,25 +285,48 @@ def iter_frames(path: str | Path, start: int = 0,
             yield 0, to_grey(read_image(path), path)
         return
     clock = _clock(path)
+    seek_pts = None
+    if start > 0 and clock is not None and (clock.keyframes <= start).any():
+        seek_pts = int(clock.keyframe_pts[clock.keyframes <= start][-1])
+    try:
+        yield from _decoded(path, clock, start, stop, seek_pts)
+    except _SeekMissed:  # the demuxer seeks by bytes (e.g. MPEG-TS): decode from the start
+        yield from _decoded(path, clock, start, stop, None)
+
+
+class _SeekMissed(Exception):
+    """A seek landed after the frame asked for (before any frame was handed over)."""
+
+
+def _decoded(path: Path, clock: _Clock | None, start: int, stop: int | None,
+             seek_pts: int | None) -> Iterator[tuple[int, NDArray]]:
+    """Frames ``start <= index < stop``, decoding from the keyframe at ``seek_pts`` (or
+    from the beginning); raises _SeekMissed if the seek cannot be trusted."""
     with _open_video(path) as container:
         stream = container.streams.video[0]
         per_pts = float(stream.time_base) * clock.fps if clock else 0.0
-        index = -1
+        index = start - 1 if seek_pts is not None else -1
+        first = True
         try:
-            if start > 0 and clock is not None:
-                container.seek(clock.first_pts + int(start / per_pts), stream=stream)
+            if seek_pts is not None:
+                container.seek(seek_pts, stream=stream)
             for frame in container.decode(stream):
                 if clock is None or frame.pts is None:
+                    if first and seek_pts is not None:
+                        raise _SeekMissed  # no timestamp: where the seek landed is unknown
                     index += 1
                 else:
                     index = round((frame.pts - clock.first_pts) * per_pts)
+                if first and seek_pts is not None and index > start:
+                    raise _SeekMissed
+                first = False
                 if stop is not None and index >= stop:
                     break
                 if index >= start:
                     yield index, _luma(frame)
         except av.FFmpegError as err:
-            raise InputError(f"video cannot be decoded after frame {index} ({err})",
-                             path=path) from err
+            where = f"after frame {index}" if index >= 0 else "at its first frame"
+            raise InputError(f"video cannot be decoded {where} ({err})", path=path) from err
 
 
 def to_grey(image: NDArray, path: str | Path | None = None) -> NDArray:

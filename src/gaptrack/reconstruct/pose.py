@@ -229,13 +229,13 @@ def estimate_tag_pose(cameras: Mapping[str, Camera], corners: Mapping[str, Array
     return estimate_pose(cameras, sightings, corner_sigma_px=corner_sigma_px)
 
 
+_EULER_STEP = 1e-6  # rad, forward difference of the Euler angles
+_EULER_STEPS = Rotation.from_rotvec(_EULER_STEP * np.eye(3)).as_matrix()  # (3, 3, 3)
+
+
 def _euler_sd(R: NDArray, cov_rotvec: NDArray) -> NDArray:
     """Propagate a local rotation-vector covariance to yaw/pitch/roll standard deviations."""
     base = np.array(matrix_to_euler(R))  # (3,)
     moved = np.array(matrix_to_euler(R @ _EULER_STEPS))  # (3 angles, 3 steps)
     J = np.angle(np.exp(1j * (moved - base[:, None]))) / _EULER_STEP
     return np.sqrt(np.clip(np.diag(J @ cov_rotvec @ J.T), 0, None))
-
-
-_EULER_STEP = 1e-6  # rad, forward difference of the Euler angles
-_EULER_STEPS = Rotation.from_rotvec(_EULER_STEP * np.eye(3)).as_matrix()  # (3, 3, 3)

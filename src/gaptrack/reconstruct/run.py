@@ -104,8 +104,7 @@ def _pose_row(frame: int, fps: float, pose: TagPose | None, config: PipelineConf
 
 
 def detection_options(config: PipelineConfig) -> DetectOptions:
-    """Detector options of a config: its code list (or the body's own tag IDs) and its
-    smallest tag side."""
+    """Detector options of a config: code list (or the body's IDs) and smallest tag side."""
     ids = tuple(config.body.tag_ids) if config.codebook is None else None
     return DetectOptions(config.codebook or "master", ids, min_side_px=config.min_tag_side_px)
 
@@ -172,7 +171,8 @@ def estimate_poses(detections: pd.DataFrame, by_camera: Mapping[str, Path],
             # when only that tag's corners were seen it is already the body's optimum
             seen_tags = [(t, tp) for t, tp in zip(body.tags, poses, strict=True)
                          if tp is not None]
-            observed = sum(1 for t in body.tags if in_frame.get(t.tag_id))
+            observed = sum(1 for t in body.tags if any(
+                v is not None for v in in_frame.get(t.tag_id, {}).values()))
             start = None
             if len(seen_tags) == 1:
                 tag, tp = seen_tags[0]

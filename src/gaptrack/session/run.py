@@ -204,20 +204,25 @@ def reconstruct_session(config: PipelineConfig, out: str | Path, *,
     if twice:
         raise ConfigError(f"trial name(s) used more than once: {', '.join(twice)}",
                           path=config.path, hint="each trial writes to OUT/<name>/")
-    for trial in config.trials:
-        check_outputs(out / trial.name, trial_outputs(trial, recording=recording), force=force)
-    if calibration is None:
-        check_outputs(out, [CALIBRATION], force=force)
     _, inner = plan_workers(jobs, len(names), scheduler)
     options = cluster_options(config) if scheduler in ("slurm", "pbs") else None
     check_writable(out / RUN_LOG, force=True)
-    with folder_lock(out):  # one run per output folder: the clean-up below needs it
+    # one run per output folder: the checks and the clean-up below rely on it
+    with folder_lock(out) as locked:
+        for trial in config.trials:
+            check_outputs(out / trial.name, trial_outputs(trial, recording=recording),
+                          force=force)
+        if calibration is None:
+            check_outputs(out, [CALIBRATION], force=force)
         removed = [p for folder in [out, *(out / n for n in names)]
                    for p in remove_partials(folder)]
         start = time.perf_counter()
         with _run_log(out / RUN_LOG):
             _log.info("run start: gaptrack %s, %d trials, jobs=%s, scheduler=%s, force=%s, "
                       "recording=%s", __version__, len(names), jobs, scheduler, force, recording)
+            if not locked:
+                _log.warning("%s cannot be locked here (no file locks on this file system): "
+                             "make sure no other run writes to it", out)
             if removed:
                 _log.info("removed %d temporary file(s) of an interrupted run: %s", len(removed),
                           ", ".join(str(p) for p in removed))

@@ -92,25 +92,36 @@ def _usable_ids() -> NDArray[np.int64]:
 
 
 def _greedy(min_distance: int, against_rotations: bool) -> NDArray[np.int64]:
-    """IDs in order, each kept when its code is ``min_distance`` or more bits from the
-    all-zero code and from every code kept before it (and their rotations).
+    """IDs in order, each kept if ``min_distance`` bits or more from zero and every kept code.
 
-    A table of all 2**25 codes marks those closer than ``min_distance`` to a kept code
-    (its Hamming ball), so each candidate is one lookup.
+    "Every kept code" includes their rotations with ``against_rotations``. For small
+    distances a table of all 2**25 codes marks each kept code's Hamming ball, so a
+    candidate is one lookup; for large ones few codes are kept and each candidate is
+    compared with them directly.
     """
     ids = _usable_ids()
     canonical = to_int(encode(ids))
     rotated = to_int(rotations(encode(ids)))  # (N, 4)
-    ball = np.array([m for h in range(min_distance) for m in _flip_masks(h)], dtype=np.int64)
-    blocked = np.zeros(1 << 25, dtype=bool)
-    blocked[ball] = True  # near the all-zero code
-    kept = []
-    for i, code in enumerate(canonical.tolist()):
-        if blocked[code]:
+    near = rotated if against_rotations else rotated[:, :1]
+    kept: list[int] = []
+    if min_distance <= 3:  # balls of at most 326 codes
+        ball = np.array([m for h in range(min_distance) for m in _flip_masks(h)], np.int64)
+        blocked = np.zeros(1 << 25, dtype=bool)
+        blocked[ball] = True  # near the all-zero code
+        for i, code in enumerate(canonical.tolist()):
+            if not blocked[code]:
+                kept.append(i)
+                blocked[(near[i][:, None] ^ ball).ravel()] = True
+        return ids[kept]
+    codes = np.empty(near.size, dtype=np.int64)
+    n_codes = 0
+    for i, code in enumerate(canonical):
+        if np.bitwise_count(code) < min_distance or (
+                n_codes and np.bitwise_count(codes[:n_codes] ^ code).min() < min_distance):
             continue
         kept.append(i)
-        near = rotated[i] if against_rotations else rotated[i, :1]
-        blocked[(near[:, None] ^ ball).ravel()] = True
+        codes[n_codes:n_codes + near.shape[1]] = near[i]
+        n_codes += near.shape[1]
     return ids[kept]
 
 

@@ -111,7 +111,7 @@ def detect_files(paths: Sequence[str | Path], options: DetectOptions | None = No
         raise InputError("no input files given")
     infos = [probe(p) for p in paths]
     total = sum(info.n_frames - info.n_dropped for info in infos)
-    units = [(path, segment) for path, info in zip(paths, infos, strict=True)
+    units = [(k, segment) for k, info in enumerate(infos)
              for segment in keyframe_segments(info, options.segment_frames)]
     cores = jobs or os.cpu_count() or 1
     jobs = max(1, min(cores, len(units)))
@@ -121,8 +121,8 @@ def detect_files(paths: Sequence[str | Path], options: DetectOptions | None = No
         # in this process, one unit at a time: its decoder may use the cores given
         previous = set_decode_threads(0 if cores > 1 else 1)
         try:
-            for k, (path, segment) in enumerate(units):
-                parts[k] = detect_segment(path, options, segment)
+            for k, (file, segment) in enumerate(units):
+                parts[k] = detect_segment(paths[file], options, segment)
                 done += int(parts[k]["n_frames"])
                 if progress:
                     progress(done, total)
@@ -135,11 +135,11 @@ def detect_files(paths: Sequence[str | Path], options: DetectOptions | None = No
             if progress:
                 progress(min(done, total), total)
 
-        calls = [(path, options, segment, report) for path, segment in units]
+        calls = [(paths[file], options, segment, report) for file, segment in units]
         for k, cols in run_in_pool(detect_segment, calls, jobs, frames_done):
             if isinstance(cols, BaseException):
                 raise cols  # a worker's error, e.g. an unreadable file
             parts[k] = cols
-    frames = [_to_frame(path, _joined([c for (p, _), c in zip(units, parts, strict=True)
-                                       if p == path])) for path in paths]
+    frames = [_to_frame(path, _joined([c for (f, _), c in zip(units, parts, strict=True)
+                                       if f == file])) for file, path in enumerate(paths)]
     return pd.concat(frames, ignore_index=True)

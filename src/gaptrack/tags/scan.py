@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gaptrack.errors import ConfigError
 from gaptrack.io.media import is_image, iter_frames
 from gaptrack.tags.codebook import Codebook
 from gaptrack.tags.detect import detect
@@ -36,20 +37,25 @@ class DetectOptions:
     segment_frames: int = 200
     """Videos are processed in keyframe-aligned segments of at least this many frames."""
 
+    def __post_init__(self) -> None:
+        if int(self.segment_frames) != self.segment_frames or self.segment_frames < 1:
+            raise ConfigError(f"segment_frames must be a positive integer "
+                              f"(got {self.segment_frames})")
+
     def codebook(self) -> Codebook:
         if self.ids is not None:
             return Codebook(self.ids, name="--ids")
         return Codebook.named(self.list_name)
 
 
-def detect_segment(path: str, options: DetectOptions, segment: tuple[int, int],
+def detect_segment(path: str, options: DetectOptions, segment: tuple[int, int | None],
                    tick: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
-    """Detect the frames ``[start, stop)`` of one file; returns column arrays (no pandas
-    in the loop).
+    """Detect the frames ``[start, stop)`` of one file (``stop`` None: to its end).
 
-    Frames keep the indices :func:`iter_frames` gives them (a video's timestamps), so
-    detections after dropped frames land on their true frame numbers. ``tick(frames)``
-    reports progress along the way.
+    Returns column arrays (no pandas in the loop). Frames keep the indices
+    :func:`iter_frames` gives them (a video's timestamps), so detections after dropped
+    frames land on their true frame numbers. ``tick(frames)`` reports progress along the
+    way.
     """
     book = options.codebook()
     frames, ids, corners, hamming, quality = [], [], [], [], []

@@ -163,13 +163,13 @@ def _back_fill(
     skipped: list[NDArray], found: list[Detection], levels: _Levels, window_scale: float,
     align: int, options: tuple
 ) -> list[list[Detection]]:
-    """Results of the skipped frames of an empty stretch (oldest first), given the tags
-    ``found`` in the frame after them.
+    """Results of an empty stretch's skipped frames (oldest first), before tags ``found``.
 
-    The tags are followed backwards in time, frame by frame, as forwards (a full-frame
-    search where a tag is lost); once a frame shows no tag, the frames before it show
-    none either (a tag seen only there, for fewer than ``empty_every`` frames, is the
-    documented miss). With an ID seen twice every frame is searched in full.
+    ``found`` are the tags of the frame after them. They are followed backwards in time,
+    frame by frame, as forwards (a full-frame search where a tag is lost); once a frame
+    shows no tag, the frames before it show none either (a tag seen only there, for fewer
+    than ``empty_every`` frames, is the documented miss). With an ID seen twice every
+    frame is searched in full.
     """
     ahead = {d.tag_id: d for d in found}
     if len(ahead) < len(found):
