@@ -211,8 +211,7 @@ _decode_threads = 0  # FFmpeg decoding threads per video; 0: FFmpeg's choice (al
 
 
 def set_decode_threads(threads: int) -> int:
-    """Set how many threads decode each video from now on (0: FFmpeg's choice); returns
-    the previous setting.
+    """Set how many threads decode each video (0: FFmpeg's choice); returns the old value.
 
     Worker processes decode with one thread: when files are decoded in parallel, frame
     threading costs about a third more CPU time for the same throughput. A single video
@@ -300,8 +299,10 @@ class _SeekMissed(Exception):
 
 def _decoded(path: Path, clock: _Clock | None, start: int, stop: int | None,
              seek_pts: int | None) -> Iterator[tuple[int, NDArray]]:
-    """Frames ``start <= index < stop``, decoding from the keyframe at ``seek_pts`` (or
-    from the beginning); raises _SeekMissed if the seek cannot be trusted."""
+    """Frames ``start <= index < stop``, from the keyframe at ``seek_pts`` (None: the start).
+
+    Raises _SeekMissed, before handing over any frame, when the seek cannot be trusted.
+    """
     with _open_video(path) as container:
         stream = container.streams.video[0]
         per_pts = float(stream.time_base) * clock.fps if clock else 0.0
