@@ -147,11 +147,8 @@ def _track(
         skipped.clear()
         empty_run = 0 if found else empty_run + 1
         since += 1
-        steps = {d.tag_id: d.centre - last[d.tag_id].centre if d.tag_id in last
-                 else np.zeros(2) for d in found}
-        last = {d.tag_id: d for d in found}
-        if len(last) < len(found):
-            last = {}  # an ID seen twice: which copy is which is unknown, search full frames
+        steps, now = _advance(found, last)
+        last = now or {}  # an ID seen twice: which copy is which is unknown, search full frames
         yield found
     if skipped:  # the sequence ended in an empty stretch: search its last frame
         found, levels = _detect_grey(to_grey(skipped[-1]), *options)
@@ -171,23 +168,32 @@ def _back_fill(
     than ``empty_every`` frames, is the documented miss). With an ID seen twice every
     frame is searched in full.
     """
-    ahead = {d.tag_id: d for d in found}
-    if len(ahead) < len(found):
-        return [_detect_grey(to_grey(f), *options)[0] for f in skipped]
-    steps = {t: np.zeros(2) for t in ahead}
+    steps, ahead = _advance(found, {})
     out: list[list[Detection]] = []
     for frame in reversed(skipped):
+        if ahead is None:  # an ID seen twice: search the older frames in full
+            out.append(_detect_grey(to_grey(frame), *options)[0])
+            continue
         res = _follow(frame, ahead, steps, window_scale, align, options, levels) if ahead else []
         if res is None:
             res, levels = _detect_grey(to_grey(frame), *options)
         out.append(res)
-        steps = {d.tag_id: d.centre - ahead[d.tag_id].centre if d.tag_id in ahead
-                 else np.zeros(2) for d in res}
-        ahead = {d.tag_id: d for d in res}
-        if len(ahead) < len(res):  # an ID seen twice: search the older frames in full
-            older = skipped[:-len(out)]
-            return [_detect_grey(to_grey(f), *options)[0] for f in older] + out[::-1]
+        steps, ahead = _advance(res, ahead)
     return out[::-1]
+
+
+def _advance(
+    found: list[Detection], last: dict[int, Detection]
+) -> tuple[dict[int, NDArray[np.float64]], dict[int, Detection] | None]:
+    """Tracking state after a frame: displacements since ``last`` and tags by ID.
+
+    A tag not in ``last`` has zero displacement; the tags are None when an ID was seen
+    twice (which copy is which is unknown).
+    """
+    steps = {d.tag_id: d.centre - last[d.tag_id].centre if d.tag_id in last
+             else np.zeros(2) for d in found}
+    by_id = {d.tag_id: d for d in found}
+    return steps, by_id if len(by_id) == len(found) else None
 
 
 def _follow(
