@@ -16,10 +16,11 @@ without usable timestamps is indexed frame by frame.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import lru_cache, wraps
 from pathlib import Path
+from typing import TypeVar
 
 import av
 import cv2
@@ -28,6 +29,8 @@ from numpy.typing import NDArray
 
 from gaptrack.errors import ConfigError, InputError
 from gaptrack.io.atomic import atomic_path
+
+T = TypeVar("T")
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm", ".webp"}
 
@@ -81,21 +84,27 @@ class _Clock:
     """Their presentation timestamps, where a seek lands exactly."""
 
 
-def _clock(path: Path) -> _Clock | None:
-    """Frame timing from the container's timestamps; None when they are unusable.
+def _per_file_version(fn: Callable[[Path], T]) -> Callable[[Path], T]:
+    """Remember ``fn(path)`` per file version (path, size, modification time).
 
-    Remembered per file version (path, size, modification time): every segment of a video
-    asks for it.
+    A trial's stages and every segment of a video ask about the same files again and again.
     """
-    try:
-        stat = path.stat()
-    except OSError:  # missing: the caller's open says so
-        return None
-    return _clock_version(path, stat.st_size, stat.st_mtime_ns)
+    remembered = lru_cache(maxsize=256)(lambda path, size, mtime_ns: fn(path))
+
+    @wraps(fn)
+    def call(path: Path) -> T:
+        try:
+            stat = path.stat()
+        except OSError:
+            return fn(path)  # missing: not remembered, fn says so
+        return remembered(path, stat.st_size, stat.st_mtime_ns)
+
+    return call
 
 
-@lru_cache(maxsize=64)
-def _clock_version(path: Path, size: int, mtime_ns: int) -> _Clock | None:
+@_per_file_version
+def _clock(path: Path) -> _Clock | None:
+    """Frame timing from the container's timestamps; None when they are unusable."""
     try:
         with av.open(str(path)) as container:
             stream = container.streams.video[0]
@@ -142,22 +151,12 @@ def read_image(path: str | Path) -> NDArray:
 def probe(path: str | Path) -> MediaInfo:
     """Frame count, rate and size of an image or video, checking that it can be read.
 
-    Results are remembered per file content version (path, size, modification time), as
-    a trial's stages ask about the same videos several times.
+    Results are remembered per file version (path, size, modification time).
     """
-    path = Path(path)
-    try:
-        stat = path.stat()
-    except OSError:
-        return _probe(path)  # raises the missing-file error
-    return _probe_version(path, stat.st_size, stat.st_mtime_ns)
+    return _probe(Path(path))
 
 
-@lru_cache(maxsize=256)
-def _probe_version(path: Path, size: int, mtime_ns: int) -> MediaInfo:
-    return _probe(path)
-
-
+@_per_file_version
 def _probe(path: Path) -> MediaInfo:
     if is_image(path):
         image = read_image(path)
