@@ -149,7 +149,7 @@ def estimate_poses(detections: pd.DataFrame, by_camera: Mapping[str, Path],
     tag_rows, body_rows = [], []
     for f in range(n_frames):
         in_frame = seen.get(f, {})
-        sightings, poses = [], []
+        sightings, poses, n_tags = [], [], 0
         for tag in body.tags:
             obs = {c: uv for c, uv in in_frame.get(tag.tag_id, {}).items() if uv is not None}
             pose = None
@@ -165,14 +165,13 @@ def estimate_poses(detections: pd.DataFrame, by_camera: Mapping[str, Path],
                                        "n_cameras": 0 if pose is None else pose.n_cameras}))
             poses.append(pose)
             sightings += [Sighting(c, tag.corners(), uv) for c, uv in obs.items()]
+            n_tags += bool(obs)
         bpose = None
         if sightings:
             # one tag seen: the body pose is that tag's pose moved by its placement, and
             # when only that tag's corners were seen it is already the body's optimum
             seen_tags = [(t, tp) for t, tp in zip(body.tags, poses, strict=True)
                          if tp is not None]
-            observed = sum(1 for t in body.tags if any(
-                v is not None for v in in_frame.get(t.tag_id, {}).values()))
             start = None
             if len(seen_tags) == 1:
                 tag, tp = seen_tags[0]
@@ -180,11 +179,9 @@ def estimate_poses(detections: pd.DataFrame, by_camera: Mapping[str, Path],
                 start = (R, tp.p - R @ tag.centre)
             try:
                 bpose = estimate_pose(calibrated, sightings, initial=start,
-                                      refine=start is None or observed > 1)
+                                      refine=start is None or n_tags > 1)
             except GeometryError as err:
                 warnings.append(f"frame {f}, body: {err.message}")
-        n_tags = sum(1 for t in body.tags if any(v is not None for v in
-                                                 in_frame.get(t.tag_id, {}).values()))
         body_rows.append(_pose_row(f, config.fps, bpose, config,
                                    {"n_tags": n_tags,
                                     "n_cameras": 0 if bpose is None else bpose.n_cameras}))
