@@ -21,6 +21,8 @@ Kinematics run only for a trial with a gap length.
 
 from __future__ import annotations
 
+import importlib
+import threading
 import time
 import traceback
 from collections.abc import Callable, Mapping, Sequence
@@ -257,6 +259,10 @@ class _TrialRun:
                        lambda: self._recording(by_camera, cameras))
 
     def _detect(self, by_camera: Mapping[str, Path]) -> list[str]:
+        if self.task.recording and self.task.jobs > 1:
+            # detection workers fill the cores while this process waits: import the
+            # recording's libraries (rerun, 0.4 s) now rather than after the poses
+            threading.Thread(target=importlib.import_module, args=("gaptrack.viz",)).start()
         self.write("detections", detect_trial(by_camera, self.task.config, jobs=self.task.jobs,
                                               progress=self.progress))
         return []
