@@ -36,6 +36,46 @@ def test_track_matches_full_frame_detection(trial_frames):
             np.testing.assert_allclose(db.corners, da.corners, atol=0.01)
 
 
+def _count_batched(monkeypatch) -> list[int]:
+    """Patch the batch step to record how many frames each call did."""
+    import importlib
+
+    module = importlib.import_module("gaptrack.tags.track")
+    done: list[int] = []
+    real = module._follow_batch
+    monkeypatch.setattr(module, "_follow_batch",
+                        lambda frames, *a: done.append(len(out := real(frames, *a))) or out)
+    return done
+
+
+def test_batches_match_frame_by_frame_tracking(trial_frames, monkeypatch):
+    single = list(track(trial_frames, batch_frames=1))
+    done = _count_batched(monkeypatch)
+    batched = list(track(trial_frames, batch_frames=4))
+    assert sum(done) >= len(trial_frames) - 2  # all but the first frames, in batches
+    for a, b in zip(single, batched, strict=True):
+        assert [d.tag_id for d in b] == [d.tag_id for d in a] == [ANIMAL.body.tag_id]
+        np.testing.assert_allclose(b[0].corners, a[0].corners, atol=0.01)
+        assert b[0].quality == pytest.approx(a[0].quality, abs=0.02)
+
+
+def test_batches_at_the_frame_edge_match_full_frame_detection(monkeypatch):
+    """A tag drifting out of the frame: the batch crops extend past the edge."""
+    rng = np.random.default_rng(3)
+    tag_id = int(IDS[42])
+    corners = square(rng, 40, (40, 120), 0.4, 0.05)
+    frames = [finish(render(tag_id, corners + k * np.array([-1.5, 0.4]),
+                            np.full((240, 320), 170.0)), rng, 2.0, 0.5) for k in range(12)]
+    done = _count_batched(monkeypatch)
+    tracked = list(track(frames, batch_frames=4))
+    assert sum(done) >= 6
+    for frame, dets in zip(frames, tracked, strict=True):
+        full = detect(frame)
+        assert [d.tag_id for d in dets] == [d.tag_id for d in full]
+        for a, b in zip(full, dets, strict=True):
+            np.testing.assert_allclose(b.corners, a.corners, atol=0.01)
+
+
 def test_track_recovers_a_lost_tag_and_accepts_any_iterable(trial_frames):
     blank = np.full_like(trial_frames[0], 128)
     frames = [*trial_frames[:3], blank, *trial_frames[3:6]]
@@ -133,7 +173,8 @@ def test_no_periodic_search_while_every_listed_id_is_tracked(trial_frames, monke
 
 
 @pytest.mark.parametrize("kwargs", [{"redetect_every": 0}, {"redetect_every": 2.5},
-                                    {"empty_every": 0},
+                                    {"empty_every": 0}, {"batch_frames": 0},
+                                    {"batch_frames": 1.5},
                                     {"window_scale": 0.0}, {"min_side_px": -1}])
 def test_bad_options_raise_before_reading(kwargs):
     with pytest.raises(ConfigError):

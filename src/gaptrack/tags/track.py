@@ -5,7 +5,11 @@
 any frame where a tracked tag is not found again. On the other frames each tag's quad
 is predicted from its last refined corners moved by its last frame-to-frame
 displacement (constant velocity), and refined and decoded directly from there: no
-thresholding or contour search. A tag whose predicted quad does not
+thresholding or contour search. While tags are tracked, ``batch_frames`` frames are
+done at once: each tag's quad in the ``j``-th of them is predicted ``j`` steps ahead, and
+all are refined and decoded in one vectorised pass (the per-call cost of the numpy steps,
+not the pixels, dominates a frame's work); from the first frame in which a tag is not
+found again, frames go one at a time as below. A tag whose predicted quad does not
 converge or does not decode to a tag (occlusion, a sudden jump) is searched for in a
 square window around its predicted centre, of half-side ``window_scale`` times the
 tag's last side plus the distance it moved last frame; overlapping windows are merged.
@@ -21,14 +25,16 @@ refinement of a quad depends only on its own starting polygon). Window origins a
 multiples of the search's downscaling factor, so a tag well inside a window yields the
 same binary image, candidate polygon and therefore the same corners as a full-frame
 search of that frame. A predicted quad converges to the same edge fit from a different
-start, so its corners agree with full-frame detection to the refinement's convergence
-tolerance (about 0.01 px).
+start (one step or several ahead), so its corners agree with full-frame detection to the
+refinement's convergence tolerance (about 0.01 px).
 """
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Iterable, Iterator
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -60,6 +66,7 @@ def track(
     redetect_every: int = 25,
     empty_every: int = 5,
     window_scale: float = 1.5,
+    batch_frames: int = 4,
     threshold: float | None = None,
     min_side_px: float = 10.0,
     max_errors: int | None = None,
@@ -93,6 +100,9 @@ def track(
     window_scale : float
         Half-side of a search window in units of the tag's last side (plus its last
         frame-to-frame displacement and a fixed margin).
+    batch_frames : int
+        Tracked tags are refined and decoded in this many frames at once (1: frame by
+        frame); the results lag the input by up to ``batch_frames - 1`` frames more.
     threshold, min_side_px, max_errors, refine
         As for :func:`gaptrack.tags.detect.detect`.
 
@@ -114,15 +124,17 @@ def track(
         raise ConfigError(f"empty_every must be a positive integer, got {empty_every}")
     if not window_scale > 0:
         raise ConfigError(f"window_scale must be positive, got {window_scale}")
+    if int(batch_frames) != batch_frames or batch_frames < 1:
+        raise ConfigError(f"batch_frames must be a positive integer, got {batch_frames}")
     book = _check_options(codebook, threshold, min_side_px, max_errors)
     options = (book, threshold, float(min_side_px), max_errors, refine)
     return _track(iter(frames), int(redetect_every), int(empty_every), float(window_scale),
-                  options)
+                  int(batch_frames), options)
 
 
 def _track(
     frames: Iterator[NDArray], every: int, empty_every: int, window_scale: float,
-    options: tuple
+    batch: int, options: tuple
 ) -> Iterator[list[Detection]]:
     align = max(_search_scale(options[2]), 1)
     n_ids = len(options[0].ids)
@@ -132,7 +144,24 @@ def _track(
     since = 0
     skipped: list[NDArray] = []  # frames of an empty stretch not searched yet
     empty_run = 0  # consecutive frames searched in full that showed no tag
-    for frame in frames:
+    ahead: deque[NDArray] = deque()  # frames read, not processed yet
+    while ahead or (frame := next(frames, None)) is not None:
+        if not ahead:
+            ahead.append(frame)
+        n = batch if len(last) == n_ids else min(batch, every - since)  # not past a search
+        if levels is not None and last and n > 1:
+            while len(ahead) < n and (frame := next(frames, None)) is not None:
+                ahead.append(frame)
+            todo = list(ahead)[:n]
+            done = _follow_batch(todo, last, steps, window_scale, options, levels)
+            for found in done:
+                ahead.popleft()
+                since += 1
+                steps, last = _advance(found, last)
+                yield found
+            if len(done) == len(todo):
+                continue
+        frame = ahead.popleft()  # frame by frame from the first one a batch did not do
         if not last and empty_run >= empty_every and len(skipped) < empty_every - 1:
             skipped.append(frame)
             continue
@@ -194,6 +223,63 @@ def _advance(
              else np.zeros(2) for d in found}
     by_id = {d.tag_id: d for d in found}
     return steps, by_id if len(by_id) == len(found) else None
+
+
+def _follow_batch(
+    frames: list[NDArray],
+    last: dict[int, Detection],
+    steps: dict[int, NDArray[np.float64]],
+    window_scale: float,
+    options: tuple,
+    levels: _Levels,
+) -> list[list[Detection]]:
+    """Tracked tags in consecutive frames at once; the leading frames where all were found.
+
+    The tags' quads in frame ``j`` (1-based) are predicted ``j`` steps ahead. One crop
+    holding every prediction's window is cut from each frame and the crops are stacked
+    into one image, so all quads are refined and decoded together. Where a crop
+    extends past the frame, it is padded with the frame's edge pixels, as sampling the
+    frame itself would be. Nothing is done for a frame kind :func:`_follow` converts whole.
+    """
+    book, _, min_side_px, max_errors, refine = options
+    h, w = frames[0].shape[:2]
+    if not refine or any(f.ndim < 2 or f.dtype == np.uint16 for f in frames):
+        return []
+    ids = list(last)
+    ahead = np.arange(1, len(frames) + 1, dtype=np.float64)[:, None, None, None]
+    base = np.stack([last[t].corners for t in ids])
+    step = np.stack([steps[t] for t in ids])
+    predicted = base + ahead * step[:, None, :]  # (frames, tags, 4, 2)
+    reach = (window_scale * _side_lengths(base).max(1) + len(frames) * np.abs(step).max(1)
+             + _MARGIN_PX)
+    centres = predicted.mean(2)
+    u0, v0 = np.floor((centres - reach[:, None]).min((0, 1))).astype(int)
+    u1, v1 = np.ceil((centres + reach[:, None]).max((0, 1))).astype(int)
+    if max(u0, 0) >= min(u1, w) or max(v0, 0) >= min(v1, h):
+        return []
+    # beyond the frame edge, the crop holds what sampling the frame would: its edge pixels
+    pad = (max(-v0, 0), max(v1 - h, 0), max(-u0, 0), max(u1 - w, 0))
+    crops = [to_grey(f[max(v0, 0):v1, max(u0, 0):u1]) for f in frames]
+    if any(pad):
+        crops = [cv2.copyMakeBorder(c, *pad, cv2.BORDER_REPLICATE) for c in crops]
+    rows = v1 - v0
+    stack = np.concatenate(crops)
+    origin = np.array([u0, v0], dtype=np.float64)
+    below = np.arange(len(frames))[:, None] * np.array([0.0, rows])  # crop j's offset
+    quads = (predicted - origin + below[:, None, None, :]).reshape(-1, 4, 2)
+    quads, ok = _refine(stack, quads, np.ones(len(quads), dtype=bool), max_ring_passes=8)
+    quads = quads[ok & (_side_lengths(quads).min(1) >= min_side_px)]
+    per_frame: list[list[Detection]] = [[] for _ in frames]
+    for d in _decode(stack, quads, book, max_errors, levels.sigma) if len(quads) else []:
+        j = int(d.centre[1] // rows)
+        per_frame[j].append(Detection(d.tag_id, d.corners + origin - below[j], d.hamming,
+                                      d.quality))
+    done = []
+    for found in per_frame:
+        if sorted(d.tag_id for d in found) != sorted(ids):
+            break
+        done.append(sorted(found, key=lambda d: d.tag_id))
+    return done
 
 
 def _follow(
