@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -104,15 +105,22 @@ def test_windows_of_several_tags_match_full_frame_detection():
             np.testing.assert_allclose(b.corners, a.corners, atol=0.01)
 
 
+@pytest.mark.parametrize("static", [False, True])
 def test_empty_stretches_are_searched_sparsely_with_full_frame_results(trial_frames,
-                                                                     monkeypatch):
+                                                                     monkeypatch, static):
     """Blank frames before, between and after the tag: every frame's result equals
-    full-frame detection, but many blank frames are never searched."""
+    full-frame detection, but many blank frames are never searched, and none that has
+    not changed since the last search."""
     import importlib
 
     module = importlib.import_module("gaptrack.tags.track")
-    blank = np.full_like(trial_frames[0], 128)
-    frames = [blank] * 20 + trial_frames[:5] + [blank] * 12 + trial_frames[5:12] + [blank] * 10
+
+    def blank(k: int) -> np.ndarray:  # uniform; a new brightness every frame unless static
+        return np.full_like(trial_frames[0], 128 if static else 30 + 37 * k % 200)
+
+    frames = ([blank(k) for k in range(20)] + trial_frames[:5]
+              + [blank(k) for k in range(25, 37)] + trial_frames[5:12]
+              + [blank(k) for k in range(44, 54)])
     full = [detect(f) for f in frames]
     searches = []
     real = module._detect_grey
@@ -122,19 +130,71 @@ def test_empty_stretches_are_searched_sparsely_with_full_frame_results(trial_fra
     for a, b in zip(full, out, strict=True):
         for da, db in zip(a, b, strict=True):
             np.testing.assert_allclose(db.corners, da.corners, atol=0.01)
-    # full searches: the first 4 frames of each blank stretch, then every 4th frame, and
-    # the search that finds the tag again (the 3 frames skipped before it are tracked
-    # backwards from there); at the end, the last of the skipped frames. Stretches 20, 12,
-    # 10: 4+4+1, 4+2+1 and 4+1+1; tag frames between are tracked
-    assert len(searches) == 9 + 7 + 6
+    if static:
+        # the first frame of each blank stretch, the frame after it where the whole
+        # picture changed, and at the end the last frame
+        assert len(searches) == 2 + 2 + 2
+    else:
+        # the first 4 frames of each blank stretch, then every 4th frame, and the search
+        # that finds the tag again (the 3 frames skipped before it are tracked backwards
+        # from there); at the end, the last of the skipped frames. Stretches 20, 12, 10:
+        # 4+4+1, 4+2+1 and 4+1+1; tag frames between are tracked
+        assert len(searches) == 9 + 7 + 6
+
+
+def test_a_tag_entering_a_static_scene_is_found_where_it_changed(monkeypatch):
+    """On a still textured background, empty-stretch frames are searched only around
+    what changed: the tag sliding in is found there, as full-frame detection finds it."""
+    import importlib
+
+    module = importlib.import_module("gaptrack.tags.track")
+    rng = np.random.default_rng(11)
+    background = cv2.GaussianBlur(rng.uniform(90, 200, (360, 480)), (0, 0), 1.5)
+    tag_id = int(IDS[77])
+    corners = square(rng, 36, (0, 200), 0.3, 0.04)
+    frames = [finish(background.copy(), rng, 1.0) for _ in range(12)]
+    frames += [finish(render(tag_id, corners + np.array([8.0 * k, 0.0]), background), rng, 1.0)
+               for k in range(1, 14)]
+    calls = {"full": 0, "changed": []}
+    real_full, real_changes = module._detect_grey, module._search_changes
+    monkeypatch.setattr(module, "_detect_grey",
+                        lambda *a: calls.__setitem__("full", calls["full"] + 1) or real_full(*a))
+    monkeypatch.setattr(module, "_search_changes", lambda *a: calls["changed"].append(
+        out := real_changes(*a)) or out)
+    tracked = list(track(frames, empty_every=2))
+    for frame, dets in zip(frames, tracked, strict=True):
+        full = detect(frame)
+        assert [d.tag_id for d in dets] == [d.tag_id for d in full]
+        for a, b in zip(full, dets, strict=True):
+            np.testing.assert_allclose(b.corners, a.corners, atol=0.01)
+    assert any(tracked) and calls["full"] == 1  # only the first frame was searched whole
+    assert any(found for found in calls["changed"])  # the tag was found by a window search
+
+
+def test_a_still_empty_scene_is_still_searched_whole_every_redetect_every_frames(
+        monkeypatch):
+    """A region that never changes is searched again in full at the regular cadence (a
+    tag there that the change search could miss is found within ``N + K`` frames)."""
+    import importlib
+
+    module = importlib.import_module("gaptrack.tags.track")
+    frames = [np.full((120, 160), 128, np.uint8) for _ in range(80)]
+    index = {id(f): k for k, f in enumerate(frames)}
+    searched = []
+    real = module._detect_grey
+    # grey uint8 frames are searched as they are (no copy): the array names the frame
+    monkeypatch.setattr(module, "_detect_grey",
+                        lambda grey, *a: searched.append(index[id(grey)]) or real(grey, *a))
+    assert [len(d) for d in track(frames, redetect_every=25, empty_every=5)] == [0] * 80
+    assert searched[0] == 0 and len(searched) >= 3 and np.diff(searched).max() <= 25 + 5
 
 
 def test_a_tag_entering_among_skipped_frames_is_followed_back_to_its_first_frame(
         trial_frames, monkeypatch):
-    """Blank frames 0-8, the tag from frame 9: frames 0-3 and 7 are searched (empty),
-    8-10 skipped; frame 11 finds the tag, which is tracked back through 10 and 9; at 8
-    tracking fails, a full search shows nothing, and the results equal full-frame
-    detection in every frame."""
+    """Blank frames 0-8, the tag from frame 9: frames 0-3 and 7 are searched (empty;
+    1-3 and 7 only for changes since frame 0, and there are none), 8-10 skipped; frame 11
+    finds the tag, which is tracked back through 10 and 9; at 8 tracking fails, a full
+    search shows nothing, and the results equal full-frame detection in every frame."""
     import importlib
 
     module = importlib.import_module("gaptrack.tags.track")
@@ -148,7 +208,7 @@ def test_a_tag_entering_among_skipped_frames_is_followed_back_to_its_first_frame
     assert [len(d) for d in out] == [len(d) for d in full] == [0] * 9 + [1] * 6
     for a, b in zip(full[9:], out[9:], strict=True):
         np.testing.assert_allclose(b[0].corners, a[0].corners, atol=0.01)
-    assert len(searches) == 4 + 1 + 1 + 1
+    assert len(searches) == 1 + 1 + 1  # frames 0, 11 and 8
 
 
 def test_no_periodic_search_while_every_listed_id_is_tracked(trial_frames, monkeypatch):

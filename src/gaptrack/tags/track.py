@@ -16,7 +16,13 @@ tag's last side plus the distance it moved last frame; overlapping windows are m
 After ``empty_every`` consecutive frames without a tag, only every ``empty_every``-th frame
 is searched; when a search finds a tag, it is tracked backwards through the frames
 skipped before it (results lag the input by up to ``empty_every - 1`` frames): much of a
-trial video shows no animal.
+trial video shows no animal. In such an empty stretch a frame is searched only around
+what changed since the pixels were last searched (blocks of 8 x 8 px of which an eighth
+differ by more than the noise allows, grown by the larger of an eighth of the frame and
+1.5 times the largest tag side seen), and not at all in a still scene; the whole frame is
+searched when over half of it changed, and at least every ``redetect_every`` frames, so a
+tag the change test could miss (one uncovered only in part, larger than the growth) is
+found within ``redetect_every + empty_every`` frames.
 
 The window search is the full-frame detector's candidate search applied to each crop,
 with the noise level and threshold offset of the last full-frame search; the candidates
@@ -57,6 +63,8 @@ from gaptrack.tags.detect import (
 __all__ = ["track"]
 
 _MARGIN_PX = 12  # beyond the adaptive-threshold neighbourhood, window border effects
+_BLOCK_PX = 8  # side of the blocks compared with the reference in an empty stretch, px
+_CHANGED_FRACTION = 1 / 8  # of a block's pixels, for the block to have changed
 
 
 def track(
@@ -87,7 +95,7 @@ def track(
         every ID of the code list is being tracked it is skipped: the only tags it could
         add are second copies of tracked IDs.
     empty_every : int
-        Once ``K`` consecutive frames searched in full showed no tag (before the animal
+        Once ``K`` consecutive frames searched showed no tag (before the animal
         enters the view, after it left), only every ``K``-th frame is searched until a tag
         is found. The tags it finds are then followed backwards through the skipped
         frames, as forwards (a full-frame search where one is lost), until a frame shows
@@ -95,7 +103,9 @@ def track(
         the same way. So every frame's result is still the full-frame detector's, except
         for a tag seen in an empty stretch only for fewer than ``K`` frames before a
         frame without it (a tag flickering in and out, e.g. behind a leg, never starts an
-        empty stretch). The results lag the input by up to ``K - 1`` frames (held in
+        empty stretch), or one that the change test misses until the next whole-frame
+        search: a searched frame of an empty stretch is searched only where it changed
+        (module notes). The results lag the input by up to ``K - 1`` frames (held in
         memory).
     window_scale : float
         Half-side of a search window in units of the tag's last side (plus its last
@@ -145,6 +155,8 @@ def _track(
     skipped: list[NDArray] = []  # frames of an empty stretch not searched yet
     empty_run = 0  # consecutive frames searched in full that showed no tag
     ahead: deque[NDArray] = deque()  # frames read, not processed yet
+    reference: NDArray[np.uint8] | None = None  # in an empty stretch: pixels searched last
+    largest, margin = 0.0, 0.0  # largest tag side seen, px; reach around a change, px
     while ahead or (frame := next(frames, None)) is not None:
         if not ahead:
             ahead.append(frame)
@@ -164,13 +176,24 @@ def _track(
         frame = ahead.popleft()  # frame by frame from the first one a batch did not do
         if not last and empty_run >= empty_every and len(skipped) < empty_every - 1:
             skipped.append(frame)
+            since += 1
             continue
         found: list[Detection] | None = None
         if levels is not None and last and (since < every or len(last) == n_ids):
             found = _follow(frame, last, steps, window_scale, align, options, levels)
+        elif reference is not None and since < every:
+            found = _search_changes(frame, reference, levels, margin, align, options)
         if found is None:
-            found, levels = _detect_grey(to_grey(frame), *options)
+            if last:  # the tags are lost: a later search looks this far around a change
+                largest = max(largest, float(_side_lengths(
+                    np.stack([d.corners for d in last.values()])).max()))
+            grey = to_grey(frame)
+            found, levels = _detect_grey(grey, *options)
             since = 0
+            reference = None if found else grey.copy()
+            margin = max(min(grey.shape) / 8, 1.5 * largest)
+        elif found:
+            reference = None
         # a tag appeared: the skipped frames may show it already
         yield from _back_fill(skipped, found, levels, window_scale, align, options)
         skipped.clear()
@@ -295,7 +318,7 @@ def _follow(
     if frame.ndim < 2 or frame.dtype == np.uint16:
         return None  # uint16 depth is a whole-frame property: convert the full frame
     h, w = frame.shape[:2]
-    book, threshold, min_side_px, max_errors, refine = options
+    book, _, min_side_px, max_errors, refine = options
     ids = list(last)
     predicted = np.stack([last[t].corners + steps[t] for t in ids])
     sides = _side_lengths(predicted).max(1)
@@ -328,19 +351,77 @@ def _follow(
             if u1 <= u0 or v1 <= v0:
                 return None
             windows.append((u0 - bu0, v0 - bv0, u1 - bu0, v1 - bv0))
-        candidates = [
-            _search(grey[v0:v1, u0:u1], threshold, min_side_px, levels)[0]
-            + np.array([u0, v0], dtype=np.float64)
-            for u0, v0, u1, v1 in windows
-        ]
         known = {d.tag_id for d in found}
-        found += [d for d in _verify(grey, np.concatenate(candidates), book, min_side_px,
-                                     max_errors, refine, levels.sigma)
+        found += [d for d in _search_windows(grey, windows, options, levels)
                   if d.tag_id not in known]
         if not set(ids) <= {d.tag_id for d in found}:
             return None
     return sorted((Detection(d.tag_id, d.corners + offset, d.hamming, d.quality)
                    for d in found), key=lambda d: d.tag_id)
+
+
+def _search_windows(grey: NDArray[np.uint8], windows: list[tuple[int, int, int, int]],
+                    options: tuple, levels: _Levels) -> list[Detection]:
+    """Tags from the candidate search of each window ``(u0, v0, u1, v1)`` of ``grey``,
+    with the levels of the last full-frame search; all candidates verified together."""
+    book, threshold, min_side_px, max_errors, refine = options
+    candidates = [_search(grey[v0:v1, u0:u1], threshold, min_side_px, levels)[0]
+                  + np.array([u0, v0], dtype=np.float64) for u0, v0, u1, v1 in windows]
+    return _verify(grey, np.concatenate(candidates), book, min_side_px, max_errors, refine,
+                   levels.sigma)
+
+
+def _search_changes(frame: NDArray, reference: NDArray[np.uint8], levels: _Levels,
+                    margin: float, align: int, options: tuple) -> list[Detection] | None:
+    """Tags of an empty-stretch frame, searched only where it changed since ``reference``.
+
+    ``reference`` holds, for every pixel, its value when it was last searched without
+    finding a tag; it is brought up to date where this frame is searched and shows none.
+    None when the frame must be searched whole (over half of it changed, or a frame kind
+    converted as a whole).
+    """
+    if frame.ndim < 2 or frame.dtype == np.uint16 or frame.shape[:2] != reference.shape:
+        return None
+    grey = to_grey(frame)
+    windows = _changed_windows(grey, reference, levels.sigma, margin, align)
+    if windows is None:
+        return None
+    found = _search_windows(grey, windows, options, levels) if windows else []
+    if not found:
+        for u0, v0, u1, v1 in windows:
+            reference[v0:v1, u0:u1] = grey[v0:v1, u0:u1]
+    return found
+
+
+def _changed_windows(grey: NDArray[np.uint8], reference: NDArray[np.uint8], sigma: float,
+                     margin: float, align: int) -> list[tuple[int, int, int, int]] | None:
+    """Windows ``(u0, v0, u1, v1)`` around every block of ``grey`` that changed since
+    ``reference``, grown by ``margin`` px and merged; None if they cover over half of it.
+
+    A pixel changed when it differs by more than ``max(5, 3 sqrt(2) sigma)`` grey levels
+    (noise of a difference of two frames), a block of ``_BLOCK_PX`` squared pixels when at
+    least ``_CHANGED_FRACTION`` of its pixels did.
+    """
+    h, w = grey.shape
+    level = max(5.0, 3.0 * np.sqrt(2.0) * sigma)
+    _, changed = cv2.threshold(cv2.absdiff(grey, reference), level, 255, cv2.THRESH_BINARY)
+    bw, bh = max(w // _BLOCK_PX, 1), max(h // _BLOCK_PX, 1)
+    blocks = cv2.resize(changed, (bw, bh), interpolation=cv2.INTER_AREA)
+    blocks = (blocks > 255 * _CHANGED_FRACTION).astype(np.uint8)
+    if not blocks.any():
+        return []
+    _, _, stats, _ = cv2.connectedComponentsWithStats(blocks, connectivity=8)
+    x, y, dx, dy = stats[1:, :4].T.astype(np.float64)
+    sx, sy = w / bw, h / bh
+    boxes = np.stack([x * sx - margin, y * sy - margin, (x + dx) * sx + margin,
+                      (y + dy) * sy + margin], axis=1)
+    windows = []
+    for x0, y0, x1, y1 in _merge(boxes):
+        u0, v0 = (max(0, int(np.floor(c / align)) * align) for c in (x0, y0))
+        windows.append((u0, v0, min(w, int(np.ceil(x1))), min(h, int(np.ceil(y1)))))
+    if sum((u1 - u0) * (v1 - v0) for u0, v0, u1, v1 in windows) > 0.5 * w * h:
+        return None
+    return windows
 
 
 def _merge(boxes: NDArray[np.float64]) -> NDArray[np.float64]:
