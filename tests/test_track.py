@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from gaptrack.errors import ConfigError
+from gaptrack.errors import ConfigError, InputError
 from gaptrack.io.media import iter_frames
 from gaptrack.synth.presets import ANIMAL
 from gaptrack.synth.studio import RenderSettings, render_trial
@@ -131,9 +131,9 @@ def test_empty_stretches_are_searched_sparsely_with_full_frame_results(trial_fra
         for da, db in zip(a, b, strict=True):
             np.testing.assert_allclose(db.corners, da.corners, atol=0.01)
     if static:
-        # the first frame of each blank stretch, the frame after it where the whole
-        # picture changed, and at the end the last frame
-        assert len(searches) == 2 + 2 + 2
+        # as below, but the sparse frames of a stretch are searched only for changes:
+        # none, except where the tag's frame follows the blank ones (all changed)
+        assert len(searches) == (4 + 0 + 1) + (4 + 0 + 1) + (4 + 0 + 1)
     else:
         # the first 4 frames of each blank stretch, then every 4th frame, and the search
         # that finds the tag again (the 3 frames skipped before it are tracked backwards
@@ -161,13 +161,13 @@ def test_a_tag_entering_a_static_scene_is_found_where_it_changed(monkeypatch):
                         lambda *a: calls.__setitem__("full", calls["full"] + 1) or real_full(*a))
     monkeypatch.setattr(module, "_search_changes", lambda *a: calls["changed"].append(
         out := real_changes(*a)) or out)
-    tracked = list(track(frames, empty_every=2))
+    tracked = list(track(frames, empty_every=2))  # frames 0, 1 searched whole, then 3, 5, ...
     for frame, dets in zip(frames, tracked, strict=True):
         full = detect(frame)
         assert [d.tag_id for d in dets] == [d.tag_id for d in full]
         for a, b in zip(full, dets, strict=True):
             np.testing.assert_allclose(b.corners, a.corners, atol=0.01)
-    assert any(tracked) and calls["full"] == 1  # only the first frame was searched whole
+    assert any(tracked) and calls["full"] == 2  # only the first two frames were searched whole
     assert any(found for found in calls["changed"])  # the tag was found by a window search
 
 
@@ -189,12 +189,78 @@ def test_a_still_empty_scene_is_still_searched_whole_every_redetect_every_frames
     assert searched[0] == 0 and len(searched) >= 3 and np.diff(searched).max() <= 25 + 5
 
 
+def test_a_still_tag_missed_once_is_searched_whole_again(trial_frames, monkeypatch):
+    """A tag appears and stays still, and its first search fails to read it: the next
+    frame is searched in full again (not only for changes since that search), as every
+    frame is until ``empty_every`` searches in a row found nothing."""
+    import importlib
+
+    module = importlib.import_module("gaptrack.tags.track")
+    blank = np.full_like(trial_frames[0], 128)
+    frames = [blank, blank] + [trial_frames[0]] * 8  # the tag, still, from frame 2
+    real, calls = module._detect_grey, []
+
+    def flaky(*a):
+        calls.append(1)
+        return ([], real(*a)[1]) if len(calls) == 3 else real(*a)  # frame 2 misses it
+
+    monkeypatch.setattr(module, "_detect_grey", flaky)
+    out = list(track(frames, empty_every=4))
+    assert [len(d) for d in out] == [0, 0, 0] + [1] * 7
+
+
+def test_change_search_reach_and_reference_updates(monkeypatch):
+    """After a large tag is lost the change search reaches 1.5 tag sides around a change;
+    a blob that moves in and stops is searched while it moves, then no longer."""
+    import importlib
+
+    module = importlib.import_module("gaptrack.tags.track")
+    rng = np.random.default_rng(5)
+    background = cv2.GaussianBlur(rng.uniform(90, 200, (480, 640)), (0, 0), 1.5)
+    side = 120.0
+    tag = render(int(IDS[9]), square(rng, side, (320, 240), 0.2, 0.0), background)
+    frames = [finish(tag, rng, 1.0) for _ in range(3)]  # the tag, then it is gone
+    for k in range(30):  # a dark blob slides in from the left, stops at frame 10
+        img = background.copy()
+        x = 10 + 15 * min(k, 10)
+        img[200:240, x:x + 40] = 30.0
+        frames.append(finish(img, rng, 1.0))
+    seen = []
+    real = module._changed_windows
+    monkeypatch.setattr(module, "_changed_windows", lambda grey, ref, sigma, margin, align:
+                        seen.append((margin, out := real(grey, ref, sigma, margin, align)))
+                        or out)
+    out = list(track(frames, empty_every=2, redetect_every=100))
+    assert [len(d) for d in out[:3]] == [1, 1, 1] and not any(out[3:])
+    margins = {m for m, _ in seen}
+    assert len(margins) == 1 and abs(margins.pop() - 1.5 * side) < 0.1 * side
+    assert any(w for _, w in seen[:3])  # the moving blob was searched around
+    assert seen[-1][1] == [] and seen[-2][1] == []  # once still, nothing changed
+
+
+def test_frames_of_changing_shape_and_non_frames(trial_frames):
+    """Any iterable of frames: a shorter frame inside a batch is tracked as detect sees
+    it, and an item that is not a frame (even None) is an error, not the end."""
+    frames = list(trial_frames[:6])
+    frames[2] = frames[2][:-4]
+    for frame, dets in zip(frames, track(frames), strict=True):
+        full = detect(frame)
+        assert [d.tag_id for d in dets] == [d.tag_id for d in full]
+        for a, b in zip(full, dets, strict=True):
+            np.testing.assert_allclose(b.corners, a.corners, atol=0.01)
+    with pytest.raises(InputError):
+        list(track([trial_frames[0], None, trial_frames[1]], batch_frames=1))
+    with pytest.raises(InputError):
+        list(track([trial_frames[0], np.zeros(5, np.uint8)]))
+
+
 def test_a_tag_entering_among_skipped_frames_is_followed_back_to_its_first_frame(
         trial_frames, monkeypatch):
-    """Blank frames 0-8, the tag from frame 9: frames 0-3 and 7 are searched (empty;
-    1-3 and 7 only for changes since frame 0, and there are none), 8-10 skipped; frame 11
-    finds the tag, which is tracked back through 10 and 9; at 8 tracking fails, a full
-    search shows nothing, and the results equal full-frame detection in every frame."""
+    """Blank frames 0-8, the tag from frame 9: frames 0-3 and 7 are searched (empty; 7
+    only for changes since frame 3, and there are none), 8-10 skipped; frame 11 changed
+    whole and finds the tag, which is tracked back through 10 and 9; at 8 tracking fails,
+    a full search shows nothing, and the results equal full-frame detection in every
+    frame."""
     import importlib
 
     module = importlib.import_module("gaptrack.tags.track")
@@ -208,7 +274,7 @@ def test_a_tag_entering_among_skipped_frames_is_followed_back_to_its_first_frame
     assert [len(d) for d in out] == [len(d) for d in full] == [0] * 9 + [1] * 6
     for a, b in zip(full[9:], out[9:], strict=True):
         np.testing.assert_allclose(b[0].corners, a[0].corners, atol=0.01)
-    assert len(searches) == 1 + 1 + 1  # frames 0, 11 and 8
+    assert len(searches) == 4 + 1 + 1  # frames 0-3, 11 and 8
 
 
 def test_no_periodic_search_while_every_listed_id_is_tracked(trial_frames, monkeypatch):

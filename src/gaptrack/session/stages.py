@@ -21,6 +21,7 @@ Kinematics run only for a trial with a gap length.
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import threading
 import time
@@ -260,9 +261,10 @@ class _TrialRun:
 
     def _detect(self, by_camera: Mapping[str, Path]) -> list[str]:
         if self.task.recording and self.task.jobs > 1:
-            # detection workers fill the cores while this process waits: import the
-            # recording's libraries (rerun, 0.4 s) now rather than after the poses
-            threading.Thread(target=importlib.import_module, args=("gaptrack.viz",)).start()
+            # detection workers (if the trial has several videos or segments) fill the
+            # cores while this process waits: import the recording's libraries (rerun,
+            # 0.4 s) now rather than after the poses
+            threading.Thread(target=_import_early, args=("gaptrack.viz",)).start()
         self.write("detections", detect_trial(by_camera, self.task.config, jobs=self.task.jobs,
                                               progress=self.progress))
         return []
@@ -310,6 +312,12 @@ class _TrialRun:
         return TrialReport(self.task.trial.name, status, reason, outcome, tuple(self.run),
                            tuple(self.cached), time.perf_counter() - start, n_frames,
                            tuple(self.warnings), trace)
+
+
+def _import_early(module: str) -> None:
+    """Import ``module`` ahead of its use; an error is left to that use to raise."""
+    with contextlib.suppress(Exception):
+        importlib.import_module(module)
 
 
 def run_trial(task: TrialTask, tick: Tick | None = None) -> TrialReport:

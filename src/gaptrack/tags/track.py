@@ -8,21 +8,24 @@ displacement (constant velocity), and refined and decoded directly from there: n
 thresholding or contour search. While tags are tracked, ``batch_frames`` frames are
 done at once: each tag's quad in the ``j``-th of them is predicted ``j`` steps ahead, and
 all are refined and decoded in one vectorised pass (the per-call cost of the numpy steps,
-not the pixels, dominates a frame's work); from the first frame in which a tag is not
-found again, frames go one at a time as below. A tag whose predicted quad does not
+not the pixels, dominates a frame's work); the first frame of a batch in which a tag is
+not found again goes on as below, and after a batch that did no frame the next
+``batch_frames`` frames go one at a time. A tag whose predicted quad does not
 converge or does not decode to a tag (occlusion, a sudden jump) is searched for in a
 square window around its predicted centre, of half-side ``window_scale`` times the
 tag's last side plus the distance it moved last frame; overlapping windows are merged.
 After ``empty_every`` consecutive frames without a tag, only every ``empty_every``-th frame
 is searched; when a search finds a tag, it is tracked backwards through the frames
 skipped before it (results lag the input by up to ``empty_every - 1`` frames): much of a
-trial video shows no animal. In such an empty stretch a frame is searched only around
-what changed since the pixels were last searched (blocks of 8 x 8 px of which an eighth
-differ by more than the noise allows, grown by the larger of an eighth of the frame and
-1.5 times the largest tag side seen), and not at all in a still scene; the whole frame is
-searched when over half of it changed, and at least every ``redetect_every`` frames, so a
-tag the change test could miss (one uncovered only in part, larger than the growth) is
-found within ``redetect_every + empty_every`` frames.
+trial video shows no animal. Those sparse frames are searched only around what changed
+since the pixels were last searched (blocks of 8 x 8 px of which an eighth differ by
+more than the noise allows, grown by the larger of an eighth of the frame and 1.5 times
+the largest side of the tags lost so far), with the levels of the last full-frame
+search, and not at all in a still scene; the whole frame is searched when the grown
+blocks cover over half of it, and at least every ``redetect_every`` frames. So a tag the
+change test misses is found within ``redetect_every + empty_every`` frames: one
+uncovered only in part and larger than the growth, or one that stays still after
+``empty_every`` searches in a row failed to read it (noise, blur).
 
 The window search is the full-frame detector's candidate search applied to each crop,
 with the noise level and threshold offset of the last full-frame search; the candidates
@@ -31,8 +34,10 @@ refinement of a quad depends only on its own starting polygon). Window origins a
 multiples of the search's downscaling factor, so a tag well inside a window yields the
 same binary image, candidate polygon and therefore the same corners as a full-frame
 search of that frame. A predicted quad converges to the same edge fit from a different
-start (one step or several ahead), so its corners agree with full-frame detection to the
-refinement's convergence tolerance (about 0.01 px).
+start (one step or several ahead), so its corners agree with full-frame detection to
+within the refinement's convergence: a median of 0.02 px, up to about 0.15 px on
+strongly foreshortened tags, where the fit converges slowly (on the benchmark's lateral
+camera; both are then as close to the true corners, 0.06 px on average).
 """
 
 from __future__ import annotations
@@ -65,6 +70,8 @@ __all__ = ["track"]
 _MARGIN_PX = 12  # beyond the adaptive-threshold neighbourhood, window border effects
 _BLOCK_PX = 8  # side of the blocks compared with the reference in an empty stretch, px
 _CHANGED_FRACTION = 1 / 8  # of a block's pixels, for the block to have changed
+_REMAP_ROWS = 32767  # cv2.remap reads images of fewer rows
+_END = object()  # the end of the frames (any item, even None, is a frame)
 
 
 def track(
@@ -104,9 +111,8 @@ def track(
         for a tag seen in an empty stretch only for fewer than ``K`` frames before a
         frame without it (a tag flickering in and out, e.g. behind a leg, never starts an
         empty stretch), or one that the change test misses until the next whole-frame
-        search: a searched frame of an empty stretch is searched only where it changed
-        (module notes). The results lag the input by up to ``K - 1`` frames (held in
-        memory).
+        search: the sparse frames are searched only where they changed (module notes).
+        The results lag the input by up to ``K - 1`` frames (held in memory).
     window_scale : float
         Half-side of a search window in units of the tag's last side (plus its last
         frame-to-frame displacement and a fixed margin).
@@ -153,27 +159,30 @@ def _track(
     levels: _Levels | None = None
     since = 0
     skipped: list[NDArray] = []  # frames of an empty stretch not searched yet
-    empty_run = 0  # consecutive frames searched in full that showed no tag
-    ahead: deque[NDArray] = deque()  # frames read, not processed yet
-    reference: NDArray[np.uint8] | None = None  # in an empty stretch: pixels searched last
-    largest, margin = 0.0, 0.0  # largest tag side seen, px; reach around a change, px
-    while ahead or (frame := next(frames, None)) is not None:
-        if not ahead:
-            ahead.append(frame)
+    empty_run = 0  # consecutive frames searched that showed no tag
+    queued: deque[NDArray] = deque()  # frames read, not processed yet
+    solo = 0  # frames to do one at a time, after a batch that did none
+    reference: NDArray[np.uint8] | None = None  # pixels of the last search that found none
+    largest, margin = 0.0, 0.0  # largest side of the tags lost so far; reach of a change, px
+    while queued or (frame := next(frames, _END)) is not _END:
+        if not queued:
+            queued.append(frame)
         n = batch if len(last) == n_ids else min(batch, every - since)  # not past a search
-        if levels is not None and last and n > 1:
-            while len(ahead) < n and (frame := next(frames, None)) is not None:
-                ahead.append(frame)
-            todo = list(ahead)[:n]
+        if levels is not None and last and n > 1 and not solo:
+            while len(queued) < n and (frame := next(frames, _END)) is not _END:
+                queued.append(frame)
+            todo = list(queued)[:n]
             done = _follow_batch(todo, last, steps, window_scale, options, levels)
             for found in done:
-                ahead.popleft()
+                queued.popleft()
                 since += 1
                 steps, last = _advance(found, last)
                 yield found
             if len(done) == len(todo):
                 continue
-        frame = ahead.popleft()  # frame by frame from the first one a batch did not do
+            solo = 0 if done else batch  # e.g. a tag found only by its window search
+        solo = max(solo - 1, 0)
+        frame = queued.popleft()  # one at a time, from the first frame a batch did not do
         if not last and empty_run >= empty_every and len(skipped) < empty_every - 1:
             skipped.append(frame)
             since += 1
@@ -181,7 +190,7 @@ def _track(
         found: list[Detection] | None = None
         if levels is not None and last and (since < every or len(last) == n_ids):
             found = _follow(frame, last, steps, window_scale, align, options, levels)
-        elif reference is not None and since < every:
+        elif reference is not None and empty_run >= empty_every and since < every:
             found = _search_changes(frame, reference, levels, margin, align, options)
         if found is None:
             if last:  # the tags are lost: a later search looks this far around a change
@@ -192,8 +201,6 @@ def _track(
             since = 0
             reference = None if found else grey.copy()
             margin = max(min(grey.shape) / 8, 1.5 * largest)
-        elif found:
-            reference = None
         # a tag appeared: the skipped frames may show it already
         yield from _back_fill(skipped, found, levels, window_scale, align, options)
         skipped.clear()
@@ -248,6 +255,12 @@ def _advance(
     return steps, by_id if len(by_id) == len(found) else None
 
 
+def _croppable(frame: object) -> bool:
+    """Whether parts of ``frame`` can be converted alone (uint16 depth is a whole-frame
+    property; anything else that is not an image is left to :func:`to_grey` to refuse)."""
+    return isinstance(frame, np.ndarray) and frame.ndim >= 2 and frame.dtype != np.uint16
+
+
 def _follow_batch(
     frames: list[NDArray],
     last: dict[int, Detection],
@@ -262,17 +275,21 @@ def _follow_batch(
     holding every prediction's window is cut from each frame and the crops are stacked
     into one image, so all quads are refined and decoded together. Where a crop
     extends past the frame, it is padded with the frame's edge pixels, as sampling the
-    frame itself would be. Nothing is done for a frame kind :func:`_follow` converts whole.
+    frame itself would be. The batch ends before a frame of another shape, and where the
+    stack would grow too tall for OpenCV's sampling. Nothing is done (``[]``) for a frame
+    kind :func:`_follow` converts whole, or without sub-pixel refinement.
     """
     book, _, min_side_px, max_errors, refine = options
-    h, w = frames[0].shape[:2]
-    if not refine or any(f.ndim < 2 or f.dtype == np.uint16 for f in frames):
+    if not refine or not all(map(_croppable, frames)):
         return []
+    h, w = frames[0].shape[:2]
+    frames = frames[:next((k for k, f in enumerate(frames) if f.shape != frames[0].shape),
+                          len(frames))]  # a crop's rows must not change within the stack
     ids = list(last)
-    ahead = np.arange(1, len(frames) + 1, dtype=np.float64)[:, None, None, None]
+    steps_ahead = np.arange(1, len(frames) + 1, dtype=np.float64)[:, None, None, None]
     base = np.stack([last[t].corners for t in ids])
     step = np.stack([steps[t] for t in ids])
-    predicted = base + ahead * step[:, None, :]  # (frames, tags, 4, 2)
+    predicted = base + steps_ahead * step[:, None, :]  # (frames, tags, 4, 2)
     reach = (window_scale * _side_lengths(base).max(1) + len(frames) * np.abs(step).max(1)
              + _MARGIN_PX)
     centres = predicted.mean(2)
@@ -286,15 +303,19 @@ def _follow_batch(
     if any(pad):
         crops = [cv2.copyMakeBorder(c, *pad, cv2.BORDER_REPLICATE) for c in crops]
     rows = v1 - v0
-    stack = np.concatenate(crops)
+    keep = max(1, min(len(frames), (_REMAP_ROWS - 1) // rows))
+    stack = np.concatenate(crops[:keep])
+    predicted = predicted[:keep]
     origin = np.array([u0, v0], dtype=np.float64)
-    below = np.arange(len(frames))[:, None] * np.array([0.0, rows])  # crop j's offset
+    below = np.arange(keep)[:, None] * np.array([0.0, rows])  # crop j's offset
     quads = (predicted - origin + below[:, None, None, :]).reshape(-1, 4, 2)
     quads, ok = _refine(stack, quads, np.ones(len(quads), dtype=bool), max_ring_passes=8)
     quads = quads[ok & (_side_lengths(quads).min(1) >= min_side_px)]
-    per_frame: list[list[Detection]] = [[] for _ in frames]
+    per_frame: list[list[Detection]] = [[] for _ in range(keep)]
     for d in _decode(stack, quads, book, max_errors, levels.sigma) if len(quads) else []:
         j = int(d.centre[1] // rows)
+        if not 0 <= j < keep:
+            continue  # drifted out of the stack: its frame misses the tag
         per_frame[j].append(Detection(d.tag_id, d.corners + origin - below[j], d.hamming,
                                       d.quality))
     done = []
@@ -315,8 +336,8 @@ def _follow(
     levels: _Levels,
 ) -> list[Detection] | None:
     """Tracked tags in ``frame``: from predicted quads, else windows; None if one is lost."""
-    if frame.ndim < 2 or frame.dtype == np.uint16:
-        return None  # uint16 depth is a whole-frame property: convert the full frame
+    if not _croppable(frame):
+        return None
     h, w = frame.shape[:2]
     book, _, min_side_px, max_errors, refine = options
     ids = list(last)
@@ -380,7 +401,7 @@ def _search_changes(frame: NDArray, reference: NDArray[np.uint8], levels: _Level
     None when the frame must be searched whole (over half of it changed, or a frame kind
     converted as a whole).
     """
-    if frame.ndim < 2 or frame.dtype == np.uint16 or frame.shape[:2] != reference.shape:
+    if not _croppable(frame) or frame.shape[:2] != reference.shape:
         return None
     grey = to_grey(frame)
     windows = _changed_windows(grey, reference, levels.sigma, margin, align)
