@@ -201,6 +201,7 @@ class _TrialRun:
         self.cached: list[str] = []
         self.warnings: list[str] = []
         self.frames_reported = 0
+        self.import_when_detecting: str | None = None  # see _detect
 
     def table(self, name: str) -> pd.DataFrame:
         """A table of this trial: computed in this run, else read from its file."""
@@ -225,6 +226,9 @@ class _TrialRun:
         self.warnings += warnings
 
     def progress(self, done: int, _total: int) -> None:
+        if self.import_when_detecting:  # frames are done: the workers are under way
+            threading.Thread(target=_import_early, args=(self.import_when_detecting,)).start()
+            self.import_when_detecting = None
         if self.tick is not None and done > self.frames_reported:
             self.tick(done - self.frames_reported)
             self.frames_reported = done
@@ -263,8 +267,9 @@ class _TrialRun:
         if self.task.recording and self.task.jobs > 1:
             # detection workers (if the trial has several videos or segments) fill the
             # cores while this process waits: import the recording's libraries (rerun,
-            # 0.4 s) now rather than after the poses
-            threading.Thread(target=_import_early, args=("gaptrack.viz",)).start()
+            # 0.4 s) then rather than after the poses; not before the workers are
+            # started, which the import would delay
+            self.import_when_detecting = "gaptrack.viz"
         self.write("detections", detect_trial(by_camera, self.task.config, jobs=self.task.jobs,
                                               progress=self.progress))
         return []
