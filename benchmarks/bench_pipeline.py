@@ -11,7 +11,8 @@ Run from the repository root (renders first; about an hour on 2 cores)::
    alternately in the same run, its videos are only decoded, with the same number of
    worker processes. Medians of the repeats.
 2. **Scaling.** A ``--trials``-trial animal session (3 cameras, 1280x1024) reconstructed
-   with ``jobs=1`` and ``jobs=2``, fresh output folders, alternately.
+   with ``jobs=1`` and ``jobs=2``, fresh output folders, alternately: by the ``gaptrack``
+   command in a new process each time, and by the library in this process.
 3. **Memory.** Peak resident memory of a process reconstructing one robot trial of
    ``N`` and of ``4 N`` frames.
 4. **Faults and resume.** A copy of the scaling session with a truncated video, a missing
@@ -188,29 +189,62 @@ def machine_ceiling(repeats: int = 3) -> float:
     return float(np.median(ratios))
 
 
-def scaling(session: Path, base: Path, repeats: int = 2) -> str:
-    from gaptrack.config import load_config
+def _cli_reconstruct(config: Path, out: Path, calibration: Path, jobs: int) -> float:
+    """Wall time of ``gaptrack reconstruct --config ... --jobs N`` in a new process."""
+    command = Path(sys.executable).with_name("gaptrack")
+    shutil.rmtree(out, ignore_errors=True)
+    t0 = time.perf_counter()
+    done = subprocess.run([str(command), "reconstruct", "--config", str(config), "-o",
+                           str(out), "--calibration", str(calibration), "--jobs", str(jobs)],
+                          capture_output=True, text=True)
+    if done.returncode != 0:
+        raise SystemExit(f"scaling run failed (jobs={jobs}): {done.stderr.strip()[-300:]}")
+    return time.perf_counter() - t0
 
+
+def scaling(session: Path, base: Path, repeats: int = 5) -> str:
+    """``--jobs 1`` vs ``--jobs 2`` on the 20-trial session, two ways.
+
+    The ``gaptrack`` command, each run a new process, as users run it: both pay their
+    start-up (imports), and the two workers of ``--jobs 2`` import in parallel. And the
+    library called in this process, warm after the first run: ``jobs=1`` then pays no
+    imports at all while each worker of ``jobs=2`` still does (about 1.3 s each), a bias
+    against ``jobs=2`` that grows as trials get faster.
+    """
     config = session / "session.toml"
     calibration = base / "scale-calib" / "calibration.parquet"
     if not calibration.exists():
         _reconstruct(config, base / "scale-calib", None, 1, recording=False)
-    times: dict[int, list[float]] = {1: [], 2: []}
+    cli: dict[int, list[float]] = {1: [], 2: []}
+    lib: dict[int, list[float]] = {1: [], 2: []}
     ceilings = []
-    for _ in range(repeats):
+    for _ in range(repeats):  # interleaved, so load drifts hit every row alike
         ceilings.append(machine_ceiling())
         for jobs in (1, 2):
+            cli[jobs].append(_cli_reconstruct(config, base / f"scale-cli-{jobs}", calibration,
+                                              jobs))
             t, reports = _reconstruct(config, base / f"scale-{jobs}", calibration, jobs)
             bad = [r for r in reports if r.status == "error"]
             if bad:
                 raise SystemExit(f"scaling run failed: {bad[0].trial}: {bad[0].reason}")
-            times[jobs].append(t)
-    t1, t2 = (float(np.median(times[j])) for j in (1, 2))
+            lib[jobs].append(t)
+
+    def row(name: str, times: dict[int, list[float]]) -> str:
+        t1, t2 = (float(np.median(times[j])) for j in (1, 2))
+        pairs = ", ".join(f"{a / b:.2f}x" for a, b in zip(times[1], times[2], strict=True))
+        return f"| {name} | {t1:.1f} | {t2:.1f} | **{t1 / t2:.2f}x** | {pairs} |"
+
+    from gaptrack.config import load_config
+
     n = len(load_config(config).trials)
-    return (f"{n}-trial animal session, {repeats} alternating repeats, medians: jobs=1 "
-            f"{t1:.1f} s, jobs=2 {t2:.1f} s: **{t1 / t2:.2f}x** faster. Machine ceiling "
-            f"in the same run (pure-Python work, 2 processes vs 1): "
-            f"{float(np.median(ceilings)):.2f}x.")
+    return "\n".join([
+        f"{n}-trial animal session, {repeats} interleaved repeats, medians (s):", "",
+        "| run | jobs=1 | jobs=2 | speed-up | each repeat |", "|---|---|---|---|---|",
+        row("`gaptrack reconstruct --config ... --jobs N` (new process each)", cli),
+        row("library call in this (warm) process", lib), "",
+        f"Machine ceiling in the same run (pure-Python work, 2 processes vs 1): "
+        f"{float(np.median(ceilings)):.2f}x (each repeat: "
+        f"{', '.join(f'{c:.2f}x' for c in ceilings)})."])
 
 
 _MEMORY_SCRIPT = """
