@@ -241,8 +241,11 @@ def test_change_search_reach_and_reference_updates(monkeypatch):
 def test_frames_of_changing_shape_and_non_frames(trial_frames):
     """Any iterable of frames: a shorter frame inside a batch is tracked as detect sees
     it, and an item that is not a frame (even None) is an error, not the end."""
-    frames = list(trial_frames[:6])
-    frames[2] = frames[2][:-4]
+    rng = np.random.default_rng(4)
+    corners = square(rng, 40, (150, 195), 0.3, 0.03)  # the crops reach past the bottom
+    frames = [finish(render(int(IDS[31]), corners + k * np.array([0.8, -0.5]),
+                            np.full((240, 320), 170.0)), rng, 2.0, 0.5) for k in range(6)]
+    frames[2] = frames[2][:-2]
     for frame, dets in zip(frames, track(frames), strict=True):
         full = detect(frame)
         assert [d.tag_id for d in dets] == [d.tag_id for d in full]
