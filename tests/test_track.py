@@ -257,6 +257,21 @@ def test_frames_of_changing_shape_and_non_frames(trial_frames):
         list(track([trial_frames[0], np.zeros(5, np.uint8)]))
 
 
+def test_colour_and_16_bit_frames_track_as_grey(trial_frames):
+    """BGR frames go through the batches and the change search as grey ones do; 16-bit
+    frames (converted whole) are searched in full; the results agree."""
+    blank = np.full_like(trial_frames[0], 128)
+    grey = [blank] * 8 + list(trial_frames[:8])
+    expected = list(track(grey, empty_every=2))
+    for frames in ([cv2.cvtColor(f, cv2.COLOR_GRAY2BGR) for f in grey],
+                   [f.astype(np.uint16) * 16 for f in grey]):
+        for a, b in zip(expected, track(frames, empty_every=2), strict=True):
+            assert [d.tag_id for d in b] == [d.tag_id for d in a]
+            for da, db in zip(a, b, strict=True):
+                np.testing.assert_allclose(db.corners, da.corners, atol=0.01)
+    assert sum(map(len, expected)) == 8
+
+
 def test_a_tag_entering_among_skipped_frames_is_followed_back_to_its_first_frame(
         trial_frames, monkeypatch):
     """Blank frames 0-8, the tag from frame 9: frames 0-3 and 7 are searched (empty; 7
