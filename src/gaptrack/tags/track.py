@@ -9,8 +9,8 @@ thresholding or contour search. While tags are tracked, ``batch_frames`` frames 
 done at once: each tag's quad in the ``j``-th of them is predicted ``j`` steps ahead, and
 all are refined and decoded in one vectorised pass (the per-call cost of the numpy steps,
 not the pixels, dominates a frame's work); the first frame of a batch in which a tag is
-not found again goes on as below, and after a batch that did no frame the next
-``batch_frames`` frames go one at a time. A tag whose predicted quad does not
+not found again goes on as below, and after a batch that did no frame, ``batch_frames``
+frames from its first go one at a time. A tag whose predicted quad does not
 converge or does not decode to a tag (occlusion, a sudden jump) is searched for in a
 square window around its predicted centre, of half-side ``window_scale`` times the
 tag's last side plus the distance it moved last frame; overlapping windows are merged.
