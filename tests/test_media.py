@@ -6,6 +6,7 @@ from itertools import pairwise
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
@@ -87,6 +88,14 @@ def test_segmented_detection_is_the_same_for_any_worker_count(trial_frames, tmp_
     whole = detect_files([path], DetectOptions(segment_frames=10_000), jobs=1)
     full_frame = detect_files([path], DetectOptions(tracking=False), jobs=1)
     assert one.equals(two)
+    parts: list = []
+    for jobs in (1, 2):  # each segment is handed over once, in order, as the table has it
+        parts.clear()
+        table = detect_files([path], cut, jobs=jobs, on_part=lambda *part: parts.append(part))
+        assert sorted(seg for _, seg, _ in parts) == segments
+        assert {camera for camera, _, _ in parts} == {"dorsal"}
+        assert pd.concat([d for _, _, d in sorted(parts, key=lambda p: p[1])],
+                         ignore_index=True).equals(table)
     assert len(one) == len(trial_frames) and one.frame.tolist() == list(range(len(trial_frames)))
     assert one[["frame", "tag_id"]].equals(whole[["frame", "tag_id"]])
     assert one[["frame", "tag_id"]].equals(full_frame[["frame", "tag_id"]])

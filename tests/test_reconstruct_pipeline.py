@@ -128,6 +128,36 @@ def test_frame_offsets_and_different_lengths(animal_short):
     assert any("different numbers of trial frames" in w for w in unsynced.warnings)
 
 
+def test_poses_fitted_segment_by_segment_equal_one_fit_of_all(animal_short):
+    """PoseSolver fed one camera range at a time, in any order (as detection segments
+    complete), fits each frame once every camera has done it, and returns the tables
+    and warnings of estimate_poses over all the detections."""
+    from gaptrack.reconstruct.run import PoseSolver, estimate_poses
+
+    cfg, cameras, videos = animal_short
+    shifted = dataclasses.replace(cfg, frame_offsets={"dorsal2": -5})
+    result = reconstruct_trial(videos, cameras, shifted, jobs=1)
+    by_camera = {Path(v).stem: Path(v) for v in videos}
+    poses, body, warnings = estimate_poses(result.detections, by_camera, cameras, shifted)
+    solver = PoseSolver(by_camera, cameras, shifted)
+    ranges = [("dorsal2", (20, None)), ("dorsal1", (0, 12)), ("dorsal2", (0, 20)),
+              ("dorsal1", (12, None))]
+    fitted_early = []
+    for camera, (start, stop) in ranges:
+        det = result.detections
+        part = det[(det.camera == camera) & (det.frame >= start)
+                   & (det.frame < (stop if stop is not None else 10**9))]
+        solver.add_segment(camera, (start, stop), part)
+        fitted_early.append(len(solver.solved))
+    # trial frames 0-4 need dorsal1 only (dorsal2 starts at 5): fitted once it has them;
+    # 5-11 once dorsal2's frames 0-19 (trial 5-24) are in too; the rest at the last range
+    assert fitted_early == [0, 5, 12, len(body)]
+    got = solver.finish()
+    pd.testing.assert_frame_equal(got[0], poses)
+    pd.testing.assert_frame_equal(got[1], body)
+    assert got[2] == warnings
+
+
 def test_a_larger_smallest_tag_side_finds_the_same_tags(animal_short):
     """``session.min_tag_side_px = 24`` (the sample's tags show 31 px or more) searches
     at half resolution and finds every tag the default finds, at the same corners."""

@@ -111,10 +111,16 @@ def detection_options(config: PipelineConfig) -> DetectOptions:
 
 def detect_trial(by_camera: Mapping[str, Path], config: PipelineConfig, *,
                  jobs: int | None = None,
-                 progress: Callable[[int, int], None] | None = None) -> pd.DataFrame:
-    """The ``detections`` table of a trial's videos (camera -> video, from check_inputs)."""
+                 progress: Callable[[int, int], None] | None = None,
+                 poses: PoseSolver | None = None) -> pd.DataFrame:
+    """The ``detections`` table of a trial's videos (camera -> video, from check_inputs).
+
+    With ``poses``, each video segment's detections are handed to it as they come in, so
+    the poses of the frames every camera has done are fitted while detection goes on.
+    """
+    on_part = None if poses is None else poses.add_segment
     return detect_files(list(by_camera.values()), detection_options(config), jobs=jobs,
-                        progress=progress)
+                        progress=progress, on_part=on_part)
 
 
 def estimate_poses(detections: pd.DataFrame, by_camera: Mapping[str, Path],
@@ -127,29 +133,84 @@ def estimate_poses(detections: pd.DataFrame, by_camera: Mapping[str, Path],
     poses, body : the ``poses`` and ``body`` tables (track frame).
     warnings : what could not be computed (duplicate IDs, degenerate frames, unseen body).
     """
-    calibrated = {c.name: c for c in cameras if c.name in by_camera}
-    body = config.body
-    warnings = []
-    det = detections[detections.tag_id.isin(body.tag_ids)]
-    corners = det[[f"{a}{i}" for i in range(4) for a in "uv"]].to_numpy().reshape(-1, 4, 2)
-    trial_frame = det.frame.to_numpy() - np.array([config.offset(c) for c in det.camera])
-    seen: dict[int, dict[int, dict[str, np.ndarray]]] = {}
-    duplicates = 0
-    for f, cam, tag, c in zip(trial_frame, det.camera, det.tag_id, corners, strict=True):
-        slot = seen.setdefault(int(f), {}).setdefault(int(tag), {})
-        if cam in slot:
-            duplicates += 1
-            slot[cam] = None  # the same ID twice in one frame: ambiguous, use neither
-        else:
-            slot[cam] = c
-    if duplicates:
-        warnings.append(f"{duplicates} duplicate tag IDs within single frames were ignored")
-    n_frames = max([probe(v).n_frames - config.offset(c) for c, v in by_camera.items()]
-                   + [0])
-    tag_rows, body_rows = [], []
-    for f in range(n_frames):
-        in_frame = seen.get(f, {})
-        sightings, poses, n_tags = [], [], 0
+    solver = PoseSolver(by_camera, cameras, config)
+    solver.add(detections)
+    return solver.finish()
+
+
+class PoseSolver:
+    """Tag and body poses of a trial's frames, fitted as the detections come in.
+
+    :meth:`add_segment` takes one camera's detections of a range of its frames; the trial
+    frames that every camera has then done are fitted at once (each frame's poses depend
+    on that frame's detections only). :meth:`finish` fits the rest and returns the same
+    tables and warnings as :func:`estimate_poses` of all the detections.
+    """
+
+    def __init__(self, by_camera: Mapping[str, Path], cameras: Sequence[Camera],
+                 config: PipelineConfig):
+        self.config = config
+        self.calibrated = {c.name: c for c in cameras if c.name in by_camera}
+        lengths = {c: probe(v).n_frames for c, v in by_camera.items()}
+        self.n_frames = max([n - config.offset(c) for c, n in lengths.items()] + [0])
+        # trial frames each camera has done; those outside its video count as done
+        self.done_by = {c: np.ones(self.n_frames, dtype=bool) for c in by_camera}
+        for c, n in lengths.items():
+            first = -config.offset(c)
+            self.done_by[c][max(first, 0):max(first + n, 0)] = False
+        self.seen: dict[int, dict[int, dict[str, np.ndarray | None]]] = {}
+        self.duplicates = 0
+        self.solved: dict[int, tuple[list[dict], dict, list[str]]] = {}
+
+    def add(self, detections: pd.DataFrame) -> None:
+        """Take detections in (any cameras and frames; none may come twice)."""
+        det = detections[detections.tag_id.isin(self.config.body.tag_ids)]
+        corners = det[[f"{a}{i}" for i in range(4) for a in "uv"]].to_numpy().reshape(-1, 4, 2)
+        trial_frame = det.frame.to_numpy() - np.array([self.config.offset(c)
+                                                       for c in det.camera])
+        for f, cam, tag, c in zip(trial_frame, det.camera, det.tag_id, corners, strict=True):
+            slot = self.seen.setdefault(int(f), {}).setdefault(int(tag), {})
+            if cam in slot:
+                self.duplicates += 1
+                slot[cam] = None  # the same ID twice in one frame: ambiguous, use neither
+            else:
+                slot[cam] = c
+
+    def add_segment(self, camera: str, frames: tuple[int, int | None],
+                    detections: pd.DataFrame) -> None:
+        """Take one camera's detections of its frames ``[start, stop)`` (stop None: to its
+        end); fit the frames that every camera has now done."""
+        self.add(detections)
+        offset = self.config.offset(camera)
+        start, stop = frames
+        stop = self.n_frames + offset if stop is None else stop
+        self.done_by[camera][max(start - offset, 0):max(stop - offset, 0)] = True
+        ready = np.logical_and.reduce(list(self.done_by.values()))
+        for f in np.flatnonzero(ready):
+            if int(f) not in self.solved:
+                self.solved[int(f)] = self._solve(int(f))
+
+    def finish(self) -> tuple[pd.DataFrame, pd.DataFrame, list[str]]:
+        """Fit the frames not fitted yet; the ``poses`` and ``body`` tables and warnings."""
+        warnings = ([f"{self.duplicates} duplicate tag IDs within single frames were ignored"]
+                    if self.duplicates else [])
+        tag_rows, body_rows = [], []
+        for f in range(self.n_frames):
+            rows, body_row, frame_warnings = self.solved.get(f) or self._solve(f)
+            tag_rows += rows
+            body_rows.append(body_row)
+            warnings += frame_warnings
+        body = self.config.body
+        if not any(r.get("_p") is not None for r in body_rows):
+            warnings.append(f"the body's tag(s) {body.tag_ids} were never seen")
+        return _poses_frame(tag_rows), _body_frame(body_rows, body), warnings
+
+    def _solve(self, f: int) -> tuple[list[dict], dict, list[str]]:
+        """Tag rows, the body row and the warnings of trial frame ``f``."""
+        config, body, calibrated = self.config, self.config.body, self.calibrated
+        in_frame = self.seen.get(f, {})
+        warnings: list[str] = []
+        tag_rows, sightings, poses, n_tags = [], [], [], 0
         for tag in body.tags:
             obs = {c: uv for c, uv in in_frame.get(tag.tag_id, {}).items() if uv is not None}
             pose = None
@@ -182,12 +243,10 @@ def estimate_poses(detections: pd.DataFrame, by_camera: Mapping[str, Path],
                                       refine=start is None or n_tags > 1)
             except GeometryError as err:
                 warnings.append(f"frame {f}, body: {err.message}")
-        body_rows.append(_pose_row(f, config.fps, bpose, config,
-                                   {"n_tags": n_tags,
-                                    "n_cameras": 0 if bpose is None else bpose.n_cameras}))
-    if not any(r.get("_p") is not None for r in body_rows):
-        warnings.append(f"the body's tag(s) {body.tag_ids} were never seen")
-    return _poses_frame(tag_rows), _body_frame(body_rows, body), warnings
+        body_row = _pose_row(f, config.fps, bpose, config,
+                             {"n_tags": n_tags,
+                              "n_cameras": 0 if bpose is None else bpose.n_cameras})
+        return tag_rows, body_row, warnings
 
 
 def trial_kinematics(body_table: pd.DataFrame, config: PipelineConfig, *,

@@ -47,6 +47,7 @@ from gaptrack.io.tables import (
     write_table,
 )
 from gaptrack.reconstruct.run import (
+    PoseSolver,
     TrialResult,
     check_inputs,
     detect_trial,
@@ -202,6 +203,7 @@ class _TrialRun:
         self.warnings: list[str] = []
         self.frames_reported = 0
         self.import_when_detecting: str | None = None  # see _detect
+        self.poses_so_far: PoseSolver | None = None  # see _detect
 
     def table(self, name: str) -> pd.DataFrame:
         """A table of this trial: computed in this run, else read from its file."""
@@ -247,7 +249,7 @@ class _TrialRun:
 
         detect_key = stage_key("detect", {c: file_digest(v) for c, v in by_camera.items()},
                                detection_options(config))
-        self.stage("detect", detect_key, lambda: self._detect(by_camera))
+        self.stage("detect", detect_key, lambda: self._detect(by_camera, cameras))
         key = stage_key("poses", detect_key, file_digest(task.calibration), config.body,
                         {"origin_m": config.track.origin, "yaw": config.track.yaw},
                         config.frame_offsets, config.fps)
@@ -263,20 +265,26 @@ class _TrialRun:
             self.stage("recording", stage_key("recording", key),
                        lambda: self._recording(by_camera, cameras))
 
-    def _detect(self, by_camera: Mapping[str, Path]) -> list[str]:
+    def _detect(self, by_camera: Mapping[str, Path], cameras: Sequence[Camera]) -> list[str]:
         if self.task.recording and self.task.jobs > 1:
             # detection workers (if the trial has several videos or segments) fill the
             # cores while this process waits: import the recording's libraries (rerun,
             # 0.4 s) then rather than after the poses; not before the workers are
             # started, which the import would delay
             self.import_when_detecting = "gaptrack.viz"
+        # the poses of the frames every camera has done are fitted while detection goes on
+        self.poses_so_far = PoseSolver(by_camera, cameras, self.task.config)
         self.write("detections", detect_trial(by_camera, self.task.config, jobs=self.task.jobs,
-                                              progress=self.progress))
+                                              progress=self.progress,
+                                              poses=self.poses_so_far))
         return []
 
     def _poses(self, by_camera: Mapping[str, Path], cameras: Sequence[Camera]) -> list[str]:
-        poses, body, warnings = estimate_poses(self.table("detections"), by_camera, cameras,
-                                               self.task.config)
+        if self.poses_so_far is not None:  # fed by this run's detection
+            poses, body, warnings = self.poses_so_far.finish()
+        else:
+            poses, body, warnings = estimate_poses(self.table("detections"), by_camera,
+                                                   cameras, self.task.config)
         self.write("poses", poses)
         self.write("body", body)
         return warnings

@@ -29,6 +29,8 @@ __all__ = ["DetectOptions", "camera_name", "detect_files", "read_id_file"]
 
 Progress = Callable[[int, int], None]
 """``progress(frames_done, frames_total)`` across all inputs."""
+OnPart = Callable[[str, tuple[int, int | None], pd.DataFrame], None]
+"""``on_part(camera, (start, stop), detections)`` of one file or segment."""
 
 
 def read_id_file(path: str | Path) -> tuple[int, ...]:
@@ -84,7 +86,8 @@ def _diagonal_centres(corners: np.ndarray) -> np.ndarray:
 
 
 def detect_files(paths: Sequence[str | Path], options: DetectOptions | None = None, *,
-                 jobs: int | None = None, progress: Progress | None = None) -> pd.DataFrame:
+                 jobs: int | None = None, progress: Progress | None = None,
+                 on_part: OnPart | None = None) -> pd.DataFrame:
     """Detect tags in every frame of every file; one ``detections`` table.
 
     Parameters
@@ -98,6 +101,11 @@ def detect_files(paths: Sequence[str | Path], options: DetectOptions | None = No
         then uses several threads unless ``jobs`` is 1.
     progress : callable, optional
         Called as frames complete.
+    on_part : callable, optional
+        Called in this process as each file or segment is done, with its camera, its
+        frames ``(start, stop)`` (stop None: to the end) and its detections. Segments
+        are done in order of their start across files (the first segment of every file,
+        then the second, ...), so every camera's early frames are complete first.
 
     Raises
     ------
@@ -111,8 +119,9 @@ def detect_files(paths: Sequence[str | Path], options: DetectOptions | None = No
         raise InputError("no input files given")
     infos = [probe(p) for p in paths]
     total = sum(info.n_frames - info.n_dropped for info in infos)
-    units = [(k, segment) for k, info in enumerate(infos)
-             for segment in keyframe_segments(info, options.segment_frames)]
+    units = [(k, segment) for _, k, segment in sorted(
+        (j, k, segment) for k, info in enumerate(infos)
+        for j, segment in enumerate(keyframe_segments(info, options.segment_frames)))]
     cores = jobs or os.cpu_count() or 1
     jobs = max(1, min(cores, len(units)))
     parts: list[dict | None] = [None] * len(units)
@@ -123,6 +132,8 @@ def detect_files(paths: Sequence[str | Path], options: DetectOptions | None = No
         try:
             for k, (file, segment) in enumerate(units):
                 parts[k] = detect_segment(paths[file], options, segment)
+                if on_part:
+                    on_part(camera_name(paths[file]), segment, _to_frame(paths[file], parts[k]))
                 done += int(parts[k]["n_frames"])
                 if progress:
                     progress(done, total)
@@ -140,6 +151,9 @@ def detect_files(paths: Sequence[str | Path], options: DetectOptions | None = No
             if isinstance(cols, BaseException):
                 raise cols  # a worker's error, e.g. an unreadable file
             parts[k] = cols
+            if on_part:
+                file, segment = units[k]
+                on_part(camera_name(paths[file]), segment, _to_frame(paths[file], cols))
     frames = [_to_frame(path, _joined([c for (f, _), c in zip(units, parts, strict=True)
                                        if f == file])) for file, path in enumerate(paths)]
     return pd.concat(frames, ignore_index=True)
