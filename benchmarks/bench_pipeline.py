@@ -247,6 +247,9 @@ def scaling(session: Path, base: Path, repeats: int = 5) -> str:
         f"{', '.join(f'{c:.2f}x' for c in ceilings)})."])
 
 
+# Peak resident memory of this process's own address space: Linux's VmHWM, which starts
+# afresh at exec. getrusage's ru_maxrss does not (it is kept across exec), so a child
+# started from this large benchmark process would report this process's peak instead.
 _MEMORY_SCRIPT = """
 import resource, sys
 from pathlib import Path
@@ -254,7 +257,12 @@ from gaptrack.config import load_config
 from gaptrack.session import reconstruct_session
 reconstruct_session(load_config(sys.argv[1]), Path(sys.argv[2]),
                     calibration=Path(sys.argv[3]), jobs=1)
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+try:
+    status = Path("/proc/self/status").read_text()
+    print(next(int(line.split()[1]) for line in status.splitlines()
+               if line.startswith("VmHWM:")))
+except OSError:
+    print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 """
 
 
