@@ -272,6 +272,27 @@ def test_colour_and_16_bit_frames_track_as_grey(trial_frames):
     assert sum(map(len, expected)) == 8
 
 
+def test_batches_stay_within_opencvs_image_height(trial_frames, monkeypatch):
+    """A batch whose stacked crops would exceed cv2.remap's row limit is cut short (the
+    limit lowered here, so that only two crops fit); the results do not change."""
+    import importlib
+
+    module = importlib.import_module("gaptrack.tags.track")
+    expected = list(track(trial_frames[:12], batch_frames=1))
+    done = _count_batched(monkeypatch)
+    real = module._decode
+    rows = []
+    monkeypatch.setattr(module, "_decode", lambda grey, *a: rows.append(grey.shape[0])
+                        or real(grey, *a))
+    side = max(np.ptp(d.corners[:, 1]) for ds in expected for d in ds)
+    monkeypatch.setattr(module, "_REMAP_ROWS", int(2 * (3 * side + 60)))
+    out = list(track(trial_frames[:12], batch_frames=4))
+    assert max(done) <= 2 < 4 and max(rows) < module._REMAP_ROWS
+    for a, b in zip(expected, out, strict=True):
+        assert [d.tag_id for d in b] == [d.tag_id for d in a]
+        np.testing.assert_allclose(b[0].corners, a[0].corners, atol=0.01)
+
+
 def test_a_tag_entering_among_skipped_frames_is_followed_back_to_its_first_frame(
         trial_frames, monkeypatch):
     """Blank frames 0-8, the tag from frame 9: frames 0-3 and 7 are searched (empty; 7
