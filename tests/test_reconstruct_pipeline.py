@@ -136,15 +136,17 @@ def test_poses_fitted_segment_by_segment_equal_one_fit_of_all(animal_short):
 
     cfg, cameras, videos = animal_short
     shifted = dataclasses.replace(cfg, frame_offsets={"dorsal2": -5})
-    result = reconstruct_trial(videos, cameras, shifted, jobs=1)
+    det = reconstruct_trial(videos, cameras, shifted, jobs=1).detections
+    det = pd.concat([det, det[(det.camera == "dorsal1") & (det.frame == 3)]],
+                    ignore_index=True)  # an ID twice in one frame: warned about, not used
     by_camera = {Path(v).stem: Path(v) for v in videos}
-    poses, body, warnings = estimate_poses(result.detections, by_camera, cameras, shifted)
+    poses, body, warnings = estimate_poses(det, by_camera, cameras, shifted)
+    assert warnings and "duplicate" in warnings[0]
     solver = PoseSolver(by_camera, cameras, shifted)
     ranges = [("dorsal2", (20, None)), ("dorsal1", (0, 12)), ("dorsal2", (0, 20)),
               ("dorsal1", (12, None))]
     fitted_early = []
     for camera, (start, stop) in ranges:
-        det = result.detections
         part = det[(det.camera == camera) & (det.frame >= start)
                    & (det.frame < (stop if stop is not None else 10**9))]
         solver.add_segment(camera, (start, stop), part)
@@ -156,6 +158,34 @@ def test_poses_fitted_segment_by_segment_equal_one_fit_of_all(animal_short):
     pd.testing.assert_frame_equal(got[0], poses)
     pd.testing.assert_frame_equal(got[1], body)
     assert got[2] == warnings
+
+
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_detection_feeds_the_pose_fit_as_it_goes(animal_short, jobs):
+    """detect_trial(poses=...) hands every segment over; the fit equals estimate_poses of
+    the table it returns (a camera starting late, so its early trial frames need only the
+    other), and detections arriving for a frame already fitted make it fitted again."""
+    from gaptrack.reconstruct.run import PoseSolver, detect_trial, estimate_poses
+
+    cfg, cameras, videos = animal_short
+    shifted = dataclasses.replace(cfg, frame_offsets={"dorsal1": 3})
+    by_camera = {Path(v).stem: Path(v) for v in videos}
+    solver = PoseSolver(by_camera, cameras, shifted)
+    table = detect_trial(by_camera, shifted, jobs=jobs, poses=solver)
+    assert solver.solved  # fitted during detection
+    expected = estimate_poses(table, by_camera, cameras, shifted)
+    got = solver.finish()
+    pd.testing.assert_frame_equal(got[0], expected[0])
+    pd.testing.assert_frame_equal(got[1], expected[1])
+    assert got[2] == expected[2]
+    # trial frame 5 (dorsal1's frame 8) fitted before dorsal1's detections of it come in
+    d1, d2 = table[table.camera == "dorsal1"], table[table.camera == "dorsal2"]
+    late = PoseSolver(by_camera, cameras, shifted)
+    late.add_segment("dorsal1", (0, None), d1[d1.frame != 8])
+    late.add_segment("dorsal2", (0, None), d2)
+    assert late.solved[5][1]["n_cameras"] == 1
+    late.add(d1[d1.frame == 8])
+    pd.testing.assert_frame_equal(late.finish()[1], expected[1])
 
 
 def test_a_larger_smallest_tag_side_finds_the_same_tags(animal_short):

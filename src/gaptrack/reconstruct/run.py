@@ -161,6 +161,7 @@ class PoseSolver:
         self.seen: dict[int, dict[int, dict[str, np.ndarray | None]]] = {}
         self.duplicates = 0
         self.solved: dict[int, tuple[list[dict], dict, list[str]]] = {}
+        self.error: Exception | None = None  # of a fit during add_segment, raised by finish
 
     def add(self, detections: pd.DataFrame) -> None:
         """Take detections in (any cameras and frames; none may come twice)."""
@@ -169,6 +170,7 @@ class PoseSolver:
         trial_frame = det.frame.to_numpy() - np.array([self.config.offset(c)
                                                        for c in det.camera])
         for f, cam, tag, c in zip(trial_frame, det.camera, det.tag_id, corners, strict=True):
+            self.solved.pop(int(f), None)  # fitted without these detections: fit again
             slot = self.seen.setdefault(int(f), {}).setdefault(int(tag), {})
             if cam in slot:
                 self.duplicates += 1
@@ -179,24 +181,33 @@ class PoseSolver:
     def add_segment(self, camera: str, frames: tuple[int, int | None],
                     detections: pd.DataFrame) -> None:
         """Take one camera's detections of its frames ``[start, stop)`` (stop None: to its
-        end); fit the frames that every camera has now done."""
+        end); fit the frames that every camera has now done. An error of a fit is kept for
+        :meth:`finish` to raise, so that the detection under way goes on."""
         self.add(detections)
         offset = self.config.offset(camera)
         start, stop = frames
         stop = self.n_frames + offset if stop is None else stop
-        self.done_by[camera][max(start - offset, 0):max(stop - offset, 0)] = True
-        ready = np.logical_and.reduce(list(self.done_by.values()))
-        for f in np.flatnonzero(ready):
-            if int(f) not in self.solved:
-                self.solved[int(f)] = self._solve(int(f))
+        lo, hi = max(start - offset, 0), max(stop - offset, 0)
+        self.done_by[camera][lo:hi] = True
+        # only frames of this range can have become ready (the others wait for finish)
+        ready = np.logical_and.reduce([done[lo:hi] for done in self.done_by.values()])
+        for f in (lo + np.flatnonzero(ready)).tolist():
+            if f not in self.solved and self.error is None:
+                try:
+                    self.solved[f] = self._solve(f)
+                except Exception as err:  # re-raised by finish
+                    self.error = err
 
     def finish(self) -> tuple[pd.DataFrame, pd.DataFrame, list[str]]:
         """Fit the frames not fitted yet; the ``poses`` and ``body`` tables and warnings."""
+        if self.error is not None:
+            raise self.error
         warnings = ([f"{self.duplicates} duplicate tag IDs within single frames were ignored"]
                     if self.duplicates else [])
         tag_rows, body_rows = [], []
         for f in range(self.n_frames):
-            rows, body_row, frame_warnings = self.solved.get(f) or self._solve(f)
+            rows, body_row, frame_warnings = self.solved[f] if f in self.solved else (
+                self._solve(f))
             tag_rows += rows
             body_rows.append(body_row)
             warnings += frame_warnings

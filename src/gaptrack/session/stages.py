@@ -249,10 +249,11 @@ class _TrialRun:
 
         detect_key = stage_key("detect", {c: file_digest(v) for c, v in by_camera.items()},
                                detection_options(config))
-        self.stage("detect", detect_key, lambda: self._detect(by_camera, cameras))
         key = stage_key("poses", detect_key, file_digest(task.calibration), config.body,
                         {"origin_m": config.track.origin, "yaw": config.track.yaw},
                         config.frame_offsets, config.fps)
+        fit_poses = task.force or not self.manifest.up_to_date("poses", key)
+        self.stage("detect", detect_key, lambda: self._detect(by_camera, cameras, fit_poses))
         self.stage("poses", key, lambda: self._poses(by_camera, cameras))
         if has_gap(trial):
             key = stage_key("kinematics", key, trial.gap_length_m, config.classify,
@@ -265,7 +266,8 @@ class _TrialRun:
             self.stage("recording", stage_key("recording", key),
                        lambda: self._recording(by_camera, cameras))
 
-    def _detect(self, by_camera: Mapping[str, Path], cameras: Sequence[Camera]) -> list[str]:
+    def _detect(self, by_camera: Mapping[str, Path], cameras: Sequence[Camera],
+                fit_poses: bool) -> list[str]:
         if self.task.recording and self.task.jobs > 1:
             # detection workers (if the trial has several videos or segments) fill the
             # cores while this process waits: import the recording's libraries (rerun,
@@ -273,15 +275,17 @@ class _TrialRun:
             # started, which the import would delay
             self.import_when_detecting = "gaptrack.viz"
         # the poses of the frames every camera has done are fitted while detection goes on
-        self.poses_so_far = PoseSolver(by_camera, cameras, self.task.config)
+        if fit_poses:
+            self.poses_so_far = PoseSolver(by_camera, cameras, self.task.config)
         self.write("detections", detect_trial(by_camera, self.task.config, jobs=self.task.jobs,
                                               progress=self.progress,
                                               poses=self.poses_so_far))
         return []
 
     def _poses(self, by_camera: Mapping[str, Path], cameras: Sequence[Camera]) -> list[str]:
-        if self.poses_so_far is not None:  # fed by this run's detection
-            poses, body, warnings = self.poses_so_far.finish()
+        solver, self.poses_so_far = self.poses_so_far, None
+        if solver is not None:  # fed by this run's detection
+            poses, body, warnings = solver.finish()
         else:
             poses, body, warnings = estimate_poses(self.table("detections"), by_camera,
                                                    cameras, self.task.config)

@@ -103,9 +103,9 @@ def detect_files(paths: Sequence[str | Path], options: DetectOptions | None = No
         Called as frames complete.
     on_part : callable, optional
         Called in this process as each file or segment is done, with its camera, its
-        frames ``(start, stop)`` (stop None: to the end) and its detections. Segments
-        are done in order of their start across files (the first segment of every file,
-        then the second, ...), so every camera's early frames are complete first.
+        frames ``(start, stop)`` (stop None: to the end) and its detections. Segments are
+        started in order of their first frame across files, so every camera's early
+        frames tend to be complete first; they are handed over as they complete.
 
     Raises
     ------
@@ -119,9 +119,9 @@ def detect_files(paths: Sequence[str | Path], options: DetectOptions | None = No
         raise InputError("no input files given")
     infos = [probe(p) for p in paths]
     total = sum(info.n_frames - info.n_dropped for info in infos)
-    units = [(k, segment) for _, k, segment in sorted(
-        (j, k, segment) for k, info in enumerate(infos)
-        for j, segment in enumerate(keyframe_segments(info, options.segment_frames)))]
+    units = sorted(((k, segment) for k, info in enumerate(infos)
+                    for segment in keyframe_segments(info, options.segment_frames)),
+                   key=lambda unit: (unit[1][0], unit[0]))  # by start, across files
     cores = jobs or os.cpu_count() or 1
     jobs = max(1, min(cores, len(units)))
     parts: list[dict | None] = [None] * len(units)
