@@ -126,14 +126,19 @@ def detect_files(paths: Sequence[str | Path], options: DetectOptions | None = No
     jobs = max(1, min(cores, len(units)))
     parts: list[dict | None] = [None] * len(units)
     done = 0
+
+    def unit_done(k: int, cols: dict[str, np.ndarray]) -> None:
+        parts[k] = cols
+        if on_part:
+            file, segment = units[k]
+            on_part(camera_name(paths[file]), segment, _to_frame(paths[file], cols))
+
     if jobs == 1:
         # in this process, one unit at a time: its decoder may use the cores given
         previous = set_decode_threads(0 if cores > 1 else 1)
         try:
             for k, (file, segment) in enumerate(units):
-                parts[k] = detect_segment(paths[file], options, segment)
-                if on_part:
-                    on_part(camera_name(paths[file]), segment, _to_frame(paths[file], parts[k]))
+                unit_done(k, detect_segment(paths[file], options, segment))
                 done += int(parts[k]["n_frames"])
                 if progress:
                     progress(done, total)
@@ -150,10 +155,7 @@ def detect_files(paths: Sequence[str | Path], options: DetectOptions | None = No
         for k, cols in run_in_pool(detect_segment, calls, jobs, frames_done):
             if isinstance(cols, BaseException):
                 raise cols  # a worker's error, e.g. an unreadable file
-            parts[k] = cols
-            if on_part:
-                file, segment = units[k]
-                on_part(camera_name(paths[file]), segment, _to_frame(paths[file], cols))
+            unit_done(k, cols)
     frames = [_to_frame(path, _joined([c for (f, _), c in zip(units, parts, strict=True)
                                        if f == file])) for file, path in enumerate(paths)]
     return pd.concat(frames, ignore_index=True)
