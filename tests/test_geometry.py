@@ -85,6 +85,26 @@ def test_projection_is_the_documented_lens_model_with_skew(dist, skew, seed):
     np.testing.assert_allclose(cam.project(pts), expected, rtol=0, atol=1e-7)
 
 
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.floats(-0.3, 0.3), min_size=5, max_size=5), st.floats(-5.0, 5.0),
+       st.integers(0, 2**31 - 1))
+def test_projection_jacobian_is_the_derivative_of_the_projection(dist, skew, seed):
+    """``project_with_jacobian`` gives ``project``'s pixels and, for any distortion and
+    skew, their derivatives by the world point (central differences agree)."""
+    base = _camera(dist=dist)
+    K = base.K.copy()
+    K[0, 1] = skew
+    cam = Camera("c", K, base.dist, base.R, base.t, base.width, base.height)
+    pts = np.random.default_rng(seed).uniform(-0.05, 0.05, (2, 5, 3))
+    uv, duv = cam.project_with_jacobian(pts)
+    assert uv.shape == (2, 5, 2) and duv.shape == (2, 5, 2, 3)
+    np.testing.assert_allclose(uv, cam.project(pts), rtol=0, atol=1e-9)
+    h = 1e-6
+    numeric = np.stack([(cam.project(pts + h * e) - cam.project(pts - h * e)) / (2 * h)
+                        for e in np.eye(3)], axis=-1)
+    np.testing.assert_allclose(duv, numeric, rtol=1e-5, atol=1e-3)
+
+
 def test_pixel_centre_convention():
     """A point on the optical axis projects onto the principal point, (W-1)/2, (H-1)/2."""
     cam = _camera(dist=(0, 0, 0, 0, 0))
@@ -105,6 +125,7 @@ def test_camera_centre_and_behind():
     np.testing.assert_allclose(cam.centre, [0.1, -0.3, 0.5], atol=1e-12)
     behind = cam.centre - 0.2 * cam.R[2]
     assert np.isnan(cam.project(behind)).all()
+    assert np.isnan(cam.project_with_jacobian(behind)[0]).all()
 
 
 def test_invalid_cameras():

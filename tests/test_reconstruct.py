@@ -128,8 +128,9 @@ def test_body_pose_fuses_several_tags():
 
 def test_a_single_tag_body_pose_is_the_tag_pose_moved_by_its_placement():
     """Fitting the body to one tag's corners is the tag's own fit in another model frame:
-    taking the moved tag pose without refitting (``refine=False``) gives the refitted pose,
-    residuals and uncertainty."""
+    the moved tag pose is already the body's optimum (the pose solver starts there), so
+    refining from it, or fitting the body from scratch, gives the same pose, residuals
+    and uncertainty."""
     from gaptrack.config import load_config
     from gaptrack.reconstruct import Sighting, estimate_pose
     from gaptrack.synth.presets import ROBOT
@@ -142,13 +143,14 @@ def test_a_single_tag_body_pose_is_the_tag_pose_moved_by_its_placement():
           for n, c in cams.items()}
     tag_pose = estimate_tag_pose(cams, uv, tag.size_m)
     moved_R = tag_pose.R @ tag.R.T
-    start = (moved_R, tag_pose.p - moved_R @ tag.centre)
+    moved_p = tag_pose.p - moved_R @ tag.centre
     sightings = [Sighting(n, tag.corners(), c) for n, c in uv.items()]
-    refit = estimate_pose(cams, sightings, initial=start)
-    taken = estimate_pose(cams, sightings, initial=start, refine=False)
-    np.testing.assert_allclose(taken.p, p, atol=2e-3)
-    np.testing.assert_allclose(taken.R, refit.R, atol=1e-7)
-    np.testing.assert_allclose(taken.p, refit.p, atol=1e-9)
-    assert taken.reproj_rms_px == pytest.approx(refit.reproj_rms_px, rel=1e-6)
-    np.testing.assert_allclose(taken.sd_position_m, refit.sd_position_m, rtol=1e-4)
-    np.testing.assert_allclose(taken.sd_angles_rad, refit.sd_angles_rad, rtol=1e-4)
+    refit = estimate_pose(cams, sightings, initial=(moved_R, moved_p))
+    scratch = estimate_pose(cams, sightings)
+    np.testing.assert_allclose(moved_p, p, atol=2e-3)
+    for fit in (refit, scratch):
+        np.testing.assert_allclose(fit.R, moved_R, atol=1e-9)
+        np.testing.assert_allclose(fit.p, moved_p, atol=1e-10)
+        assert fit.reproj_rms_px == pytest.approx(tag_pose.reproj_rms_px, rel=1e-9)
+    np.testing.assert_allclose(scratch.sd_position_m, refit.sd_position_m, rtol=1e-6)
+    np.testing.assert_allclose(scratch.sd_angles_rad, refit.sd_angles_rad, rtol=1e-6)

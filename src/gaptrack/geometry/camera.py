@@ -144,6 +144,32 @@ class Camera:
         uv[xc[..., 2] <= 0] = np.nan
         return uv
 
+    def project_with_jacobian(self, points_world: ArrayLike
+                              ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Pixels of world points (..., 3), as :meth:`project`, and their derivatives.
+
+        Returns
+        -------
+        uv : ndarray, shape (..., 2)
+            NaN for points behind the camera.
+        duv_dX : ndarray, shape (..., 2, 3)
+            Derivative of ``(u, v)`` with respect to the world point, exact for the full
+            lens model (OpenCV's analytic Jacobian).
+        """
+        xc = self.to_camera(points_world)
+        flat = np.ascontiguousarray(xc.reshape(-1, 1, 3))
+        uv, jac = cv2.projectPoints(flat, _ZERO3, _ZERO3, self._k_no_skew, self.dist)
+        uv = uv.reshape(-1, 2)
+        # rows alternate u, v of each point; columns 3:6 are d/d tvec = d/d X_camera
+        duv_dxc = jac[:, 3:6].reshape(-1, 2, 3)
+        if self.K[0, 1] != 0.0:
+            shear = self.K[0, 1] / self.K[1, 1]
+            uv[:, 0] += shear * (uv[:, 1] - self.K[1, 2])
+            duv_dxc[:, 0] += shear * duv_dxc[:, 1]
+        uv[xc.reshape(-1, 3)[:, 2] <= 0] = np.nan
+        shape = xc.shape[:-1]
+        return uv.reshape(*shape, 2), (duv_dxc @ self.R).reshape(*shape, 2, 3)
+
     def normalized_to_pixels(self, xy: ArrayLike) -> NDArray[np.float64]:
         """Distorted normalised coordinates (..., 2) to pixels (..., 2)."""
         xy = _as_points(xy, 2)

@@ -6,7 +6,15 @@ the body frame). With two or more cameras the seen points are triangulated and t
 is fitted to them (Kabsch) for a first pose; with one camera the first pose comes from
 OpenCV's square-planar PnP (IPPE) on one tag. The pose is then refined by minimising the
 reprojection error of all points in all cameras jointly, through each camera's full lens
-model, with ``scipy.optimize.least_squares``.
+model (OpenCV's analytic projection Jacobian).
+
+The refinement is Levenberg-Marquardt on the rotation manifold (each step rotates the
+current pose, ``R <- R @ exp(dr)``), run for many frames at once (:func:`fit_poses`):
+every frame is its own 6-parameter problem with its own damping and stopping, but the
+projections and 6x6 solves of all frames are single vectorised calls. A trial's
+thousands of tiny fits are then bound by arithmetic, not by per-fit Python overhead, as
+they were through ``scipy.optimize.least_squares`` (which fits one problem at a time and
+is the reference the tests compare against).
 
 Uncertainty is the Gauss-Newton covariance ``sigma^2 (J^T J)^-1`` at the optimum, with
 ``sigma`` the larger of the fitted residual scale and the expected corner noise
@@ -22,7 +30,6 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from gaptrack.errors import GeometryError
@@ -30,6 +37,12 @@ from gaptrack.geometry.camera import Camera
 from gaptrack.geometry.rotations import matrix_to_euler
 from gaptrack.reconstruct.triangulate import triangulate
 from gaptrack.tags.codebook import TAG_CORNERS
+
+_MAX_STEPS = 100
+_FTOL = 1e-14
+"""Stop when a step could lower the cost by less than this fraction of it: then the pose is
+within about 1e-6 standard deviations of the optimum."""
+_DAMPING_START, _DAMPING_MAX = 1e-3, 1e12
 
 
 @dataclass(frozen=True)
@@ -69,6 +82,38 @@ class TagPose:
 
 
 @dataclass(frozen=True)
+class PoseBatch:
+    """Poses of one rigid object in N frames (:func:`fit_poses`); NaN where none.
+
+    Attributes
+    ----------
+    R : ndarray, shape (N, 3, 3)
+    p : ndarray, shape (N, 3)
+    n_cameras : ndarray, shape (N,)
+    reproj_rms_px : ndarray, shape (N,)
+    sd_position_m, sd_angles_rad : ndarray, shape (N, 3)
+    problems : tuple of str, length N
+        Why a frame has no pose (``""`` where it has one).
+    """
+
+    R: NDArray[np.float64]
+    p: NDArray[np.float64]
+    n_cameras: NDArray[np.int64]
+    reproj_rms_px: NDArray[np.float64]
+    sd_position_m: NDArray[np.float64]
+    sd_angles_rad: NDArray[np.float64]
+    problems: tuple[str, ...]
+
+    def pose(self, i: int) -> TagPose | None:
+        """Frame ``i``'s pose, or None where it has none."""
+        if self.problems[i]:
+            return None
+        n_cameras = int(self.n_cameras[i])
+        return TagPose(self.R[i], self.p[i], n_cameras, float(self.reproj_rms_px[i]),
+                       self.sd_position_m[i], self.sd_angles_rad[i], n_cameras == 1)
+
+
+@dataclass(frozen=True)
 class Sighting:
     """Model points of one rigid object seen by one camera.
 
@@ -86,14 +131,27 @@ class Sighting:
     uv: NDArray[np.float64]
 
 
-def _kabsch(model: NDArray, points: NDArray) -> tuple[NDArray, NDArray]:
-    """Rotation and translation that best map ``model`` (N, 3) onto ``points`` (N, 3)."""
-    mc, pc = model.mean(0), points.mean(0)
-    H = (model - mc).T @ (points - pc)
+def _kabsch(model: NDArray, points: NDArray, weights: NDArray | None = None
+            ) -> tuple[NDArray, NDArray]:
+    """Rotation(s) and translation(s) that best map ``model`` (P, 3) onto ``points``.
+
+    ``points`` has shape (..., P, 3); ``weights`` (..., P), default all 1, where 0 drops a
+    point (it may then be NaN). Returns R (..., 3, 3) and t (..., 3).
+    """
+    w = np.ones(points.shape[:-1]) if weights is None else np.asarray(weights, float)
+    w = w / w.sum(axis=-1, keepdims=True)
+    points = np.where(w[..., None] > 0, points, 0.0)
+    mc = w @ model
+    pc = np.einsum("...p,...pj->...j", w, points)
+    H = np.einsum("...p,...pi,...pj->...ij", w, model - mc[..., None, :],
+                  points - pc[..., None, :])
     U, _, Vt = np.linalg.svd(H)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    return R, pc - R @ mc
+    V, Ut = np.swapaxes(Vt, -1, -2), np.swapaxes(U, -1, -2)
+    flip = np.where(np.linalg.det(V @ Ut) < 0, -1.0, 1.0)
+    V = V.copy()
+    V[..., :, 2] *= flip[..., None]
+    R = V @ Ut
+    return R, pc - np.einsum("...ij,...j->...i", R, mc)
 
 
 def _pnp_square(camera: Camera, model: NDArray, uv: NDArray) -> tuple[NDArray, NDArray]:
@@ -111,28 +169,210 @@ def _pnp_square(camera: Camera, model: NDArray, uv: NDArray) -> tuple[NDArray, N
     return R, p_sq - R @ centre
 
 
+def fit_poses(cameras: Sequence[Camera], model: ArrayLike, uv: ArrayLike, *,
+              squares: Sequence[Sequence[int]] | None = None,
+              initial: tuple[ArrayLike, ArrayLike] | None = None,
+              corner_sigma_px: float = 0.1) -> PoseBatch:
+    """Poses of one rigid object in N frames, each fitted on its own, all at once.
+
+    Parameters
+    ----------
+    cameras : sequence of Camera, length C
+    model : array_like, shape (P, 3)
+        The object's points in its own frame.
+    uv : array_like, shape (C, N, P, 2)
+        Observed pixels of every point in every camera and frame; NaN where unseen.
+    squares : sequence of index quadruples, optional
+        Model points forming a square, corners in ``TAG_CORNERS`` order: a frame that no
+        two cameras see in at least 3 points starts from PnP on the first square one
+        camera sees whole. Default: consecutive groups of 4 points (tag corners).
+    initial : (R, p), shapes (N, 3, 3) and (N, 3), optional
+        Starting poses (e.g. a body's, from its one tag's fitted pose); frames with NaN
+        there start from triangulation or PnP.
+    corner_sigma_px : float
+        Expected corner noise, the floor of the uncertainty scale.
+
+    Returns
+    -------
+    PoseBatch
+        A frame gets no pose (and a reason) if no camera sees it, it has too few points
+        for a first pose, PnP fails, or a seen point is behind a camera at the first pose.
+    """
+    model = np.asarray(model, dtype=float)
+    uv = np.asarray(uv, dtype=float)
+    n_points = len(model)
+    if model.ndim != 2 or model.shape[1] != 3 or uv.shape[:1] != (len(cameras),) or (
+            uv.ndim != 4 or uv.shape[2:] != (n_points, 2)):
+        raise GeometryError(f"model must be (P, 3) and uv (C, N, P, 2) with C = "
+                            f"{len(cameras)} cameras; got {model.shape} and {uv.shape}")
+    if squares is None:
+        squares = [range(k, k + 4) for k in range(0, n_points - 3, 4)]
+    n = uv.shape[1]
+    seen = np.isfinite(uv).all(axis=-1)  # (C, N, P)
+    R, p = np.full((n, 3, 3), np.nan), np.full((n, 3), np.nan)
+    if initial is not None:
+        R[:], p[:] = initial
+    problems = ["" if seen[:, i].any() else "a pose needs points seen by at least one camera"
+                for i in range(n)]
+    todo = np.array([not problems[i] for i in range(n)], dtype=bool) & ~(
+        np.isfinite(R).all(axis=(1, 2)) & np.isfinite(p).all(axis=1))
+    _first_poses(cameras, model, uv, seen, [list(q) for q in squares], todo, R, p, problems)
+    ok = np.array([not problem for problem in problems], dtype=bool)
+    R[~ok], p[~ok] = np.nan, np.nan
+    n_seen = seen.sum(axis=(0, 2))
+    n_cameras = seen.any(axis=2).sum(axis=0)
+    rms = np.full(n, np.nan)
+    sd_p, sd_a = np.full((n, 3), np.nan), np.full((n, 3), np.nan)
+    if ok.any():
+        R[ok], p[ok], res, jac = _refine(cameras, model, uv[:, ok], seen[:, ok], R[ok], p[ok])
+        cost = np.sum(res.reshape(len(res), -1) ** 2, axis=1)
+        behind = ~np.isfinite(cost)
+        for i in np.flatnonzero(ok)[behind]:
+            problems[i] = "a seen point is behind a camera at the first pose"
+        dof = 2 * n_seen[ok] - 6
+        sigma2 = np.maximum(np.where(dof > 0, cost / np.maximum(dof, 1), 0.0),
+                            corner_sigma_px**2)
+        cov = sigma2[:, None, None] * _inverse(_normal(jac))
+        sd_p[ok] = np.sqrt(np.clip(np.diagonal(cov, axis1=1, axis2=2)[:, 3:], 0, None))
+        sd_a[ok] = _euler_sd(R[ok], cov[:, :3, :3])
+        rms[ok] = np.sqrt(cost / (2 * n_seen[ok]))
+        bad = np.flatnonzero(ok)[behind]
+        R[bad], p[bad], rms[bad], sd_p[bad], sd_a[bad] = np.nan, np.nan, np.nan, np.nan, np.nan
+    return PoseBatch(R, p, n_cameras, rms, sd_p, sd_a, tuple(problems))
+
+
+def _first_poses(cameras, model, uv, seen, squares, todo, R, p, problems) -> None:
+    """Fill ``R``, ``p`` of the frames ``todo``: Kabsch on triangulated points, else PnP."""
+    todo = np.flatnonzero(todo)
+    if len(cameras) >= 2 and todo.size:
+        points = triangulate(cameras, uv[:, todo].reshape(len(cameras), -1, 2))
+        points = points.reshape(todo.size, len(model), 3)
+        fine = np.isfinite(points).all(axis=-1)
+        enough = fine.sum(axis=1) >= 3
+        if enough.any():
+            R[todo[enough]], p[todo[enough]] = _kabsch(model, points[enough], fine[enough])
+        todo = todo[~enough]
+    for i in todo:
+        whole = [(c, q) for q in squares for c in range(len(cameras)) if seen[c, i, q].all()]
+        if not whole:
+            problems[i] = ("too few points for a first pose: need a whole tag in one "
+                           "camera or three points seen by two cameras")
+            continue
+        c, q = whole[0]
+        try:
+            R[i], p[i] = _pnp_square(cameras[c], model[q], uv[c, i, q])
+        except GeometryError as err:
+            problems[i] = err.message
+
+
+def _residuals(cameras, model, uv, seen, R, p) -> tuple[NDArray, NDArray]:
+    """Residuals (N, C, P, 2) and their Jacobian (N, C, P, 2, 6) in the pose's tangent
+    (rotation vector applied on the right, then translation); zero where unseen."""
+    world = np.einsum("nij,pj->npi", R, model) + p[:, None]
+    skew = np.zeros((len(model), 3, 3))
+    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -model[:, 2], model[:, 1], -model[:, 0]
+    skew -= np.swapaxes(skew, 1, 2)
+    lever = -np.einsum("nij,pjk->npik", R, skew)  # d world / d rotation vector
+    n = len(R)
+    res = np.empty((n, len(cameras), len(model), 2))
+    jac = np.empty((n, len(cameras), len(model), 2, 6))
+    for c, cam in enumerate(cameras):
+        proj, d = cam.project_with_jacobian(world)
+        res[:, c] = proj - np.nan_to_num(uv[c])
+        jac[:, c, ..., :3] = d @ lever
+        jac[:, c, ..., 3:] = d
+    unseen = ~np.swapaxes(seen, 0, 1)
+    res[unseen], jac[unseen] = 0.0, 0.0
+    return res, jac
+
+
+def _normal(jac: NDArray) -> NDArray:
+    """``J^T J`` (N, 6, 6) of Jacobians (N, ..., 6)."""
+    flat = jac.reshape(len(jac), -1, 6)
+    return np.einsum("nki,nkj->nij", flat, flat)
+
+
+def _inverse(A: NDArray) -> NDArray:
+    """Inverses of (N, 6, 6); ``inf`` for a singular one."""
+    try:
+        return np.linalg.inv(A)
+    except np.linalg.LinAlgError:
+        out = np.full_like(A, np.inf)
+        for i, a in enumerate(A):
+            try:
+                out[i] = np.linalg.inv(a)
+            except np.linalg.LinAlgError:
+                pass
+        return out
+
+
+def _refine(cameras, model, uv, seen, R, p) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+    """Levenberg-Marquardt from ``R``, ``p`` (N frames at once); returns the optimum's
+    R, p, residuals and Jacobian (cost NaN where a seen point is behind a camera)."""
+    R, p = R.copy(), p.copy()
+    res, jac = _residuals(cameras, model, uv, seen, R, p)
+    cost = np.sum(res.reshape(len(res), -1) ** 2, axis=1)
+    damping = np.full(len(R), _DAMPING_START)
+    active = np.isfinite(cost)
+    for _ in range(_MAX_STEPS):
+        idx = np.flatnonzero(active)
+        if idx.size == 0:
+            break
+        A = _normal(jac[idx])
+        g = np.einsum("nki,nk->ni", jac[idx].reshape(idx.size, -1, 6),
+                      res[idx].reshape(idx.size, -1))
+        scale = np.maximum(np.diagonal(A, axis1=1, axis2=2), 1e-12 * A.trace(axis1=1,
+                                                                              axis2=2)[:, None])
+        # the decrease a full Gauss-Newton step promises, g^T A^-1 g: if nothing is left
+        # to gain, the frame has converged (a damped step's promise would stop it early)
+        gauss_newton = np.linalg.solve(A + 1e-12 * scale[:, :, None] * np.eye(6), g[..., None])
+        converged = np.einsum("ni,ni->n", g, gauss_newton[..., 0]) <= _FTOL * cost[idx]
+        active[idx[converged]] = False
+        keep = ~converged
+        idx, A, g, scale = idx[keep], A[keep], g[keep], scale[keep]
+        if idx.size == 0:
+            break
+        damped = A + (damping[idx, None] * scale)[:, :, None] * np.eye(6)
+        step = -np.linalg.solve(damped, g[..., None])[..., 0]
+        R_try = R[idx] @ Rotation.from_rotvec(step[:, :3]).as_matrix()
+        p_try = p[idx] + step[:, 3:]
+        res_try, jac_try = _residuals(cameras, model, uv[:, idx], seen[:, idx], R_try, p_try)
+        cost_try = np.sum(res_try.reshape(idx.size, -1) ** 2, axis=1)
+        better = cost_try < cost[idx]  # False for NaN: a point went behind a camera
+        take = idx[better]
+        R[take], p[take], cost[take] = R_try[better], p_try[better], cost_try[better]
+        res[take], jac[take] = res_try[better], jac_try[better]
+        damping[take] = np.maximum(damping[take] / 10, 1e-12)
+        worse = idx[~better]
+        damping[worse] *= 10
+        active[worse[damping[worse] > _DAMPING_MAX]] = False
+    return R, p, res, jac
+
+
 def estimate_pose(cameras: Mapping[str, Camera], sightings: Sequence[Sighting], *,
                   corner_sigma_px: float = 0.1,
-                  initial: tuple[NDArray, NDArray] | None = None,
-                  refine: bool = True) -> TagPose:
+                  initial: tuple[NDArray, NDArray] | None = None) -> TagPose:
     """Pose of a rigid object from its model points seen in one or more cameras.
 
     Parameters
     ----------
     cameras : mapping of name to Camera
     sightings : sequence of Sighting
-        At least one; points are matched by their model coordinates across cameras for
-        the first pose, so several cameras' sightings of one point must repeat its model
-        coordinates exactly (they do when they come from one tag definition). A single
-        camera needs a whole tag (4 corners in model order).
+        At least one; points are matched by their model coordinates across cameras, so
+        several cameras' sightings of one point must repeat its model coordinates exactly
+        (they do when they come from one tag definition). A single camera needs a whole
+        tag (the first 4 points of a sighting, in ``TAG_CORNERS`` order).
     corner_sigma_px : float
         Expected corner noise, the floor of the uncertainty scale.
     initial : (R, p), optional
         A starting pose (e.g. from a tag already fitted to the same corners); default:
         triangulation and a rigid fit, or PnP for one camera.
-    refine : bool
-        False when ``initial`` is already the optimum (the same points fitted in another
-        model frame): only its residuals and uncertainty are computed.
+
+    Raises
+    ------
+    GeometryError
+        For a camera without calibration, no sightings, a point seen twice by one
+        camera, or no first pose (see :func:`fit_poses`).
     """
     missing = sorted({s.camera for s in sightings if s.camera not in cameras})
     if missing:
@@ -140,73 +380,30 @@ def estimate_pose(cameras: Mapping[str, Camera], sightings: Sequence[Sighting], 
     if not sightings:
         raise GeometryError("a pose needs points seen by at least one camera")
     names = sorted({s.camera for s in sightings})
-    R0, p0 = _initial_pose(cameras, sightings, names) if initial is None else initial
-    # one block of model points and observations per camera: one projection call each
-    blocks = [(cameras[n],
-               np.vstack([np.asarray(s.model, float) for s in sightings if s.camera == n]),
-               np.vstack([np.asarray(s.uv, float) for s in sightings if s.camera == n]))
-              for n in names]
-    scale = max(float(np.ptp(np.vstack([b[1] for b in blocks]), axis=0).max()), 1e-6)
-
-    def stacked(x: NDArray) -> NDArray:
-        """Residuals (k, n) of k parameter vectors (k, 6) at once."""
-        R = R0 @ Rotation.from_rotvec(x[:, :3]).as_matrix()  # (k, 3, 3)
-        p = p0 + x[:, 3:]
-        return np.concatenate([
-            (cam.project(np.einsum("kij,pj->kpi", R, m) + p[:, None]) - obs).reshape(len(x), -1)
-            for cam, m, obs in blocks], axis=1)
-
-    step = np.sqrt(np.finfo(float).eps)  # scipy's forward-difference step at x = 0
-
-    def jacobian(x: NDArray) -> NDArray:
-        """Forward differences, all six columns in one vectorised evaluation."""
-        res = stacked(x + np.vstack([np.zeros(6), step * np.eye(6)]))
-        return ((res[1:] - res[0]) / step).T
-
-    if refine:
-        fit = least_squares(lambda x: stacked(x[None])[0], np.zeros(6), jac=jacobian,
-                            method="lm", x_scale=np.r_[[0.01] * 3, [scale] * 3])
-        x, res, jac = fit.x, fit.fun, fit.jac
-    else:
-        x = np.zeros(6)
-        res, jac = stacked(x[None])[0], jacobian(x)
-    R = R0 @ Rotation.from_rotvec(x[:3]).as_matrix()
-    p = p0 + x[3:]
-    dof = res.size - 6
-    sigma2 = max(float(res @ res) / dof if dof > 0 else 0.0, corner_sigma_px**2)
-    try:
-        cov = sigma2 * np.linalg.inv(jac.T @ jac)
-    except np.linalg.LinAlgError:
-        cov = np.full((6, 6), np.inf)
-    return TagPose(R, p, len(names), float(np.sqrt(np.mean(res**2))),
-                   np.sqrt(np.clip(np.diag(cov)[3:], 0, None)), _euler_sd(R, cov[:3, :3]),
-                   len(names) == 1)
-
-
-def _initial_pose(cameras, sightings, names) -> tuple[NDArray, NDArray]:
-    if len(names) >= 2:
-        keys = {}
-        for s in sightings:
-            for m in np.asarray(s.model, float):
-                keys.setdefault(m.tobytes(), m)
-        index = {k: i for i, k in enumerate(keys)}
-        uv = np.full((len(names), len(keys), 2), np.nan)
-        for s in sightings:
-            c = names.index(s.camera)
-            for m, obs in zip(np.asarray(s.model, float), np.asarray(s.uv, float),
-                              strict=True):
-                uv[c, index[m.tobytes()]] = obs
-        points = triangulate([cameras[n] for n in names], uv)
-        ok = np.isfinite(points).all(axis=1)
-        if ok.sum() >= 3:
-            return _kabsch(np.array(list(keys.values()))[ok], points[ok])
-    whole = [s for s in sightings if len(s.model) >= 4]
-    if not whole:
-        raise GeometryError("too few points for a first pose: need a whole tag in one "
-                            "camera or three points seen by two cameras")
-    best = max(whole, key=lambda s: len(s.model))
-    return _pnp_square(cameras[best.camera], np.asarray(best.model[:4], float),
-                       np.asarray(best.uv[:4], float))
+    index: dict[bytes, int] = {}
+    model: list[NDArray] = []
+    for s in sightings:
+        for m in np.asarray(s.model, dtype=float):
+            if index.setdefault(m.tobytes(), len(model)) == len(model):
+                model.append(m)
+    uv = np.full((len(names), 1, len(model), 2), np.nan)
+    squares = []
+    for s in sightings:
+        keys = [index[m.tobytes()] for m in np.asarray(s.model, dtype=float)]
+        c = names.index(s.camera)
+        if len(set(keys)) < len(keys) or np.isfinite(uv[c, 0, keys]).any():
+            raise GeometryError(f"camera {s.camera} sees a model point twice")
+        uv[c, 0, keys] = np.asarray(s.uv, dtype=float)
+        if len(keys) >= 4:
+            squares.append(keys[:4])
+    start = None if initial is None else (np.asarray(initial[0], float)[None],
+                                          np.asarray(initial[1], float)[None])
+    batch = fit_poses([cameras[n] for n in names], np.array(model), uv, squares=squares,
+                      initial=start, corner_sigma_px=corner_sigma_px)
+    pose = batch.pose(0)
+    if pose is None:
+        raise GeometryError(batch.problems[0])
+    return pose
 
 
 def estimate_tag_pose(cameras: Mapping[str, Camera], corners: Mapping[str, ArrayLike],
@@ -234,8 +431,9 @@ _EULER_STEPS = Rotation.from_rotvec(_EULER_STEP * np.eye(3)).as_matrix()  # (3, 
 
 
 def _euler_sd(R: NDArray, cov_rotvec: NDArray) -> NDArray:
-    """Propagate a local rotation-vector covariance to yaw/pitch/roll standard deviations."""
-    base = np.array(matrix_to_euler(R))  # (3,)
-    moved = np.array(matrix_to_euler(R @ _EULER_STEPS))  # (3 angles, 3 steps)
-    J = np.angle(np.exp(1j * (moved - base[:, None]))) / _EULER_STEP
-    return np.sqrt(np.clip(np.diag(J @ cov_rotvec @ J.T), 0, None))
+    """Propagate rotation-vector covariances (..., 3, 3), in the tangent at ``R``
+    (..., 3, 3), to yaw/pitch/roll standard deviations (..., 3)."""
+    base = np.stack(matrix_to_euler(R), axis=-1)[..., :, None]  # (..., 3 angles, 1)
+    moved = np.stack(matrix_to_euler(R[..., None, :, :] @ _EULER_STEPS), axis=-2)
+    J = np.angle(np.exp(1j * (moved - base))) / _EULER_STEP  # (..., angle, step)
+    return np.sqrt(np.clip(np.einsum("...ij,...jk,...ik->...i", J, cov_rotvec, J), 0, None))

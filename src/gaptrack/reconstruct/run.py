@@ -22,12 +22,12 @@ import numpy as np
 import pandas as pd
 
 from gaptrack.config import PipelineConfig
-from gaptrack.errors import GeometryError, InputError
+from gaptrack.errors import InputError
 from gaptrack.geometry.camera import Camera
 from gaptrack.geometry.rotations import matrix_to_euler
 from gaptrack.io.media import probe
 from gaptrack.io.tables import BODY, POSES
-from gaptrack.reconstruct.pose import Sighting, TagPose, estimate_pose
+from gaptrack.reconstruct.pose import TagPose, fit_poses
 from gaptrack.tags.codebook import TAG_CORNERS
 from gaptrack.tags.run import DetectOptions, camera_name, detect_files
 
@@ -191,12 +191,12 @@ class PoseSolver:
         self.done_by[camera][lo:hi] = True
         # only frames of this range can have become ready (the others wait for finish)
         ready = np.logical_and.reduce([done[lo:hi] for done in self.done_by.values()])
-        for f in (lo + np.flatnonzero(ready)).tolist():
-            if f not in self.solved and self.error is None:
-                try:
-                    self.solved[f] = self._solve(f)
-                except Exception as err:  # re-raised by finish
-                    self.error = err
+        todo = [f for f in (lo + np.flatnonzero(ready)).tolist() if f not in self.solved]
+        if todo and self.error is None:
+            try:
+                self.solved.update(self._solve(todo))
+            except Exception as err:  # re-raised by finish
+                self.error = err
 
     def finish(self) -> tuple[pd.DataFrame, pd.DataFrame, list[str]]:
         """Fit the frames not fitted yet; the ``poses`` and ``body`` tables and warnings."""
@@ -204,10 +204,11 @@ class PoseSolver:
             raise self.error
         warnings = ([f"{self.duplicates} duplicate tag IDs within single frames were ignored"]
                     if self.duplicates else [])
+        self.solved.update(self._solve([f for f in range(self.n_frames)
+                                        if f not in self.solved]))
         tag_rows, body_rows = [], []
         for f in range(self.n_frames):
-            rows, body_row, frame_warnings = self.solved[f] if f in self.solved else (
-                self._solve(f))
+            rows, body_row, frame_warnings = self.solved[f]
             tag_rows += rows
             body_rows.append(body_row)
             warnings += frame_warnings
@@ -216,48 +217,54 @@ class PoseSolver:
             warnings.append(f"the body's tag(s) {body.tag_ids} were never seen")
         return _poses_frame(tag_rows), _body_frame(body_rows, body), warnings
 
-    def _solve(self, f: int) -> tuple[list[dict], dict, list[str]]:
-        """Tag rows, the body row and the warnings of trial frame ``f``."""
-        config, body, calibrated = self.config, self.config.body, self.calibrated
-        in_frame = self.seen.get(f, {})
-        warnings: list[str] = []
-        tag_rows, sightings, poses, n_tags = [], [], [], 0
-        for tag in body.tags:
-            obs = {c: uv for c, uv in in_frame.get(tag.tag_id, {}).items() if uv is not None}
-            pose = None
-            if obs:
-                model = tag.size_m * TAG_CORNERS
-                try:
-                    pose = estimate_pose(calibrated, [Sighting(c, model, uv)
-                                                      for c, uv in obs.items()])
-                except GeometryError as err:
-                    warnings.append(f"frame {f}, tag {tag.tag_id}: {err.message}")
-            tag_rows.append(_pose_row(f, config.fps, pose, config,
-                                      {"tag_id": tag.tag_id,
-                                       "n_cameras": 0 if pose is None else pose.n_cameras}))
-            poses.append(pose)
-            sightings += [Sighting(c, tag.corners(), uv) for c, uv in obs.items()]
-            n_tags += bool(obs)
-        bpose = None
-        if sightings:
-            # one tag seen: the body pose is that tag's pose moved by its placement, and
-            # when only that tag's corners were seen it is already the body's optimum
-            seen_tags = [(t, tp) for t, tp in zip(body.tags, poses, strict=True)
-                         if tp is not None]
-            start = None
-            if len(seen_tags) == 1:
-                tag, tp = seen_tags[0]
-                R = tp.R @ tag.R.T
-                start = (R, tp.p - R @ tag.centre)
-            try:
-                bpose = estimate_pose(calibrated, sightings, initial=start,
-                                      refine=start is None or n_tags > 1)
-            except GeometryError as err:
-                warnings.append(f"frame {f}, body: {err.message}")
-        body_row = _pose_row(f, config.fps, bpose, config,
-                             {"n_tags": n_tags,
-                              "n_cameras": 0 if bpose is None else bpose.n_cameras})
-        return tag_rows, body_row, warnings
+    def _solve(self, frames: list[int]) -> dict[int, tuple[list[dict], dict, list[str]]]:
+        """Tag rows, the body row and the warnings of each trial frame of ``frames``; the
+        poses of all these frames are fitted together (:func:`fit_poses`)."""
+        if not frames:
+            return {}
+        config, body = self.config, self.config.body
+        names = list(self.calibrated)
+        cameras = [self.calibrated[c] for c in names]
+        n = len(frames)
+        warnings: list[list[str]] = [[] for _ in frames]
+        tag_rows: list[list[dict]] = [[] for _ in frames]
+        uv = np.full((len(names), n, 4 * len(body.tags), 2), np.nan)
+        for i, f in enumerate(frames):
+            for t, tag in enumerate(body.tags):
+                for cam, corners in self.seen.get(f, {}).get(tag.tag_id, {}).items():
+                    if corners is not None:  # None: the ID twice in the frame
+                        uv[names.index(cam), i, 4 * t:4 * t + 4] = corners
+        seen_tags = np.isfinite(uv[..., 0]).reshape(len(names), n, -1, 4).any(axis=(0, 3))
+        start_R, start_p = np.full((n, 3, 3), np.nan), np.full((n, 3), np.nan)
+        n_posed = np.zeros(n, dtype=int)
+        for t, tag in enumerate(body.tags):
+            fits = fit_poses(cameras, tag.size_m * TAG_CORNERS, uv[:, :, 4 * t:4 * t + 4])
+            for i, f in enumerate(frames):
+                pose = fits.pose(i)
+                if seen_tags[i, t] and pose is None:
+                    warnings[i].append(f"frame {f}, tag {tag.tag_id}: {fits.problems[i]}")
+                tag_rows[i].append(_pose_row(f, config.fps, pose, config, {
+                    "tag_id": tag.tag_id, "n_cameras": 0 if pose is None else pose.n_cameras}))
+            # one tag seen: the body pose is that tag's pose moved by its placement, which
+            # is already the body's optimum when only that tag's corners were seen
+            posed = np.isfinite(fits.p).all(axis=1)
+            R = fits.R[posed] @ tag.R.T
+            start_R[posed], start_p[posed] = R, fits.p[posed] - R @ tag.centre
+            n_posed += posed
+        several = n_posed != 1
+        start_R[several], start_p[several] = np.nan, np.nan
+        model = np.vstack([tag.corners() for tag in body.tags])
+        bodies = fit_poses(cameras, model, uv, initial=(start_R, start_p))
+        solved = {}
+        for i, f in enumerate(frames):
+            bpose = bodies.pose(i)
+            if seen_tags[i].any() and bpose is None:
+                warnings[i].append(f"frame {f}, body: {bodies.problems[i]}")
+            body_row = _pose_row(f, config.fps, bpose, config, {
+                "n_tags": int(seen_tags[i].sum()),
+                "n_cameras": 0 if bpose is None else bpose.n_cameras})
+            solved[f] = tag_rows[i], body_row, warnings[i]
+        return solved
 
 
 def trial_kinematics(body_table: pd.DataFrame, config: PipelineConfig, *,
