@@ -435,6 +435,44 @@ def test_jobqueue_cluster_takes_the_config_table():
         _jobqueue_cluster("pbs", {"cores": 1, "memory": "2GB", "no_such_option": 3})
 
 
+def _slurm_partition() -> str | None:
+    """The default partition of a SLURM cluster that answers ``sinfo``, else None."""
+    try:
+        listing = subprocess.run(["sinfo", "-h", "-o", "%P"], capture_output=True, text=True,
+                                 timeout=10, check=True).stdout.split()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    marked = [name[:-1] for name in listing if name.endswith("*")]
+    return (marked or listing or [None])[0]
+
+
+def test_slurm_cluster_matches_local_run(request, tmp_path):
+    """On a real SLURM cluster (run where ``sinfo`` answers; the base temporary folder must
+    be on a file system the nodes share, e.g. ``pytest --basetemp=/shared/tmp``), the
+    session runs as SLURM jobs through dask-jobqueue and gives the local run's tables."""
+    pytest.importorskip("dask_jobqueue")
+    partition = _slurm_partition()
+    if partition is None:
+        pytest.skip("no SLURM cluster answers `sinfo` here")
+    studio, reference = request.getfixturevalue("studio"), request.getfixturevalue("reference")
+    logs = tmp_path / "slurm-logs"
+    config = _config_with(studio, "session-slurm.toml", f"""
+        [cluster]
+        queue = "{partition}"
+        cores = 1
+        memory = "1GB"
+        walltime = "00:10:00"
+        python = "{sys.executable}"
+        log_directory = "{logs}"
+        """)
+    out = tmp_path / "slurm"
+    reports = reconstruct_session(load_config(config), out, recording=False, scheduler="slurm",
+                                  jobs=2, calibration=reference[0] / "calibration.parquet")
+    assert [r.status for r in reports] == [r.status for r in reference[1]]
+    _assert_same_tables(out, reference[0])
+    assert list(logs.glob("*.err")), "no SLURM job ran a worker"
+
+
 def test_a_second_run_on_the_same_folder_fails_at_once(studio, copy):
     """While one run holds the output folder, another gets one clear OutputError and
     touches nothing (it would otherwise delete the first run's temporary files); the lock
