@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -154,3 +156,55 @@ def test_a_single_tag_body_pose_is_the_tag_pose_moved_by_its_placement():
         assert fit.reproj_rms_px == pytest.approx(tag_pose.reproj_rms_px, rel=1e-9)
     np.testing.assert_allclose(scratch.sd_position_m, refit.sd_position_m, rtol=1e-6)
     np.testing.assert_allclose(scratch.sd_angles_rad, refit.sd_angles_rad, rtol=1e-6)
+
+
+def test_two_tag_body_through_the_pose_solver(monkeypatch):
+    """The pose solver on the tailed robot's two tags, frame by frame: both tags seen (one
+    joint body fit), one tag seen (its pose moved by its placement), one tag in a single
+    camera beside the other in two, none seen (a NaN row); detections of a camera with no
+    video or calibration are left out with one warning."""
+    import pandas as pd
+
+    import gaptrack.reconstruct.run as run
+    from gaptrack.config import load_config
+    from gaptrack.reconstruct import Sighting, estimate_pose
+    from gaptrack.synth.presets import ROBOT
+
+    config = load_config("pipelines/tailed-robot.toml")
+    body, track = config.body, config.track
+    cams = {c.name: c for c in ROBOT.cameras()}
+    monkeypatch.setattr(run, "probe", lambda path: type("Info", (), {"n_frames": 5}))
+    rng = np.random.default_rng(8)
+    R = euler_to_matrix(0.1, -0.2, 0.05)
+    p = np.array([0.05, 0.01, 0.03])
+    seen = {0: {0: list(cams), 1: list(cams)}, 1: {0: list(cams)}, 2: {1: list(cams)},
+            3: {0: ["dorsal1", "dorsal2"], 1: ["lateral"]}, 4: {}}
+    rows, sightings = [], {}
+    for f, tags in seen.items():
+        sightings[f] = []
+        for t, names in tags.items():
+            tag = body.tags[t]
+            for name in [*names, "overhead"]:  # "overhead": no video, no calibration
+                cam = cams.get(name, cams["dorsal1"])
+                uv = cam.project(p + tag.corners() @ R.T) + rng.normal(0, 0.1, (4, 2))
+                rows.append({"camera": name, "frame": f, "tag_id": tag.tag_id,
+                             **{f"{a}{i}": uv[i, k] for i in range(4)
+                                for k, a in enumerate("uv")}})
+                if name in cams:
+                    sightings[f].append(Sighting(name, tag.corners(), uv))
+    by_camera = {name: Path(f"{name}.mp4") for name in cams}
+    _, table, warnings = run.estimate_poses(pd.DataFrame(rows), by_camera,
+                                            list(cams.values()), config)
+    assert table.n_tags.tolist() == [2, 1, 1, 2, 0]
+    assert table.loc[4, "n_cameras"] == 0 and np.isnan(table.loc[4, "com_x_m"])
+    assert warnings == ["detections of camera(s) overhead ignored: no video or calibration "
+                        "of them in this trial"]
+    for f in range(4):
+        expected = estimate_pose(cams, sightings[f])
+        com = table.loc[f, ["com_x_m", "com_y_m", "com_z_m"]].to_numpy(float)
+        np.testing.assert_allclose(com, track.to_track(expected.p), atol=1e-10)
+        yaw, pitch, roll = matrix_to_euler(track.rotation_to_track(expected.R))
+        np.testing.assert_allclose(table.loc[f, ["yaw_deg", "pitch_deg", "roll_deg"]]
+                                   .to_numpy(float), np.degrees([yaw, pitch, roll]),
+                                   atol=1e-7)
+        np.testing.assert_allclose(com, track.to_track(p), atol=2e-3)

@@ -11,10 +11,12 @@ model (OpenCV's analytic projection Jacobian).
 The refinement is Levenberg-Marquardt on the rotation manifold (each step rotates the
 current pose, ``R <- R @ exp(dr)``), run for many frames at once (:func:`fit_poses`):
 every frame is its own 6-parameter problem with its own damping and stopping, but the
-projections and 6x6 solves of all frames are single vectorised calls. A trial's
-thousands of tiny fits are then bound by arithmetic, not by per-fit Python overhead, as
-they were through ``scipy.optimize.least_squares`` (which fits one problem at a time and
-is the reference the tests compare against).
+projections and 6x6 solves of all frames are single vectorised calls. Through
+``scipy.optimize.least_squares``, the reference the tests compare against, a trial's
+thousands of tiny fits are one call each, bound by per-call overhead (and, there,
+finite-difference Jacobians): 11 times slower. Fitting all frames as one block-sparse
+scipy problem would share the damping and the stopping between frames, so one hard
+frame would slow and perturb the others; it was tried, and was slower and 50 um off.
 
 Uncertainty is the Gauss-Newton covariance ``sigma^2 (J^T J)^-1`` at the optimum, with
 ``sigma`` the larger of the fitted residual scale and the expected corner noise
@@ -39,10 +41,16 @@ from gaptrack.reconstruct.triangulate import triangulate
 from gaptrack.tags.codebook import TAG_CORNERS
 
 _MAX_STEPS = 100
-_FTOL = 1e-14
-"""Stop when a step could lower the cost by less than this fraction of it: then the pose is
-within about 1e-6 standard deviations of the optimum."""
+_FTOL = 1e-12
+"""A frame has converged when a full Gauss-Newton step would lower its cost by less than
+this fraction: its pose is then within about 1e-5 standard deviations of the optimum
+(``sqrt(_FTOL * dof)``), and the fraction stays well above rounding (about 1e-14)."""
+_RESIDUAL_FLOOR_PX = 1e-9
+"""... or when its residuals are at rounding level (noise-free points)."""
 _DAMPING_START, _DAMPING_MAX = 1e-3, 1e12
+_TINY = 1e-12
+"""Relative floor of the normal matrix's diagonal: a degenerate frame (e.g. collinear
+points) still gets a finite step."""
 
 
 @dataclass(frozen=True)
@@ -90,6 +98,7 @@ class PoseBatch:
     R : ndarray, shape (N, 3, 3)
     p : ndarray, shape (N, 3)
     n_cameras : ndarray, shape (N,)
+        Cameras that see any of the frame's points (counted where there is no pose too).
     reproj_rms_px : ndarray, shape (N,)
     sd_position_m, sd_angles_rad : ndarray, shape (N, 3)
     problems : tuple of str, length N
@@ -205,44 +214,61 @@ def fit_poses(cameras: Sequence[Camera], model: ArrayLike, uv: ArrayLike, *,
             uv.ndim != 4 or uv.shape[2:] != (n_points, 2)):
         raise GeometryError(f"model must be (P, 3) and uv (C, N, P, 2) with C = "
                             f"{len(cameras)} cameras; got {model.shape} and {uv.shape}")
-    if squares is None:
-        squares = [range(k, k + 4) for k in range(0, n_points - 3, 4)]
     n = uv.shape[1]
+    squares = ([list(range(k, k + 4)) for k in range(0, n_points - 3, 4)] if squares is None
+               else [list(q) for q in squares])
+    if any(len(q) != 4 or min(q) < 0 or max(q) >= n_points for q in squares):
+        raise GeometryError(f"squares must be quadruples of model point indices below "
+                            f"{n_points}")
     seen = np.isfinite(uv).all(axis=-1)  # (C, N, P)
     R, p = np.full((n, 3, 3), np.nan), np.full((n, 3), np.nan)
     if initial is not None:
-        R[:], p[:] = initial
-    problems = ["" if seen[:, i].any() else "a pose needs points seen by at least one camera"
-                for i in range(n)]
-    todo = np.array([not problems[i] for i in range(n)], dtype=bool) & ~(
-        np.isfinite(R).all(axis=(1, 2)) & np.isfinite(p).all(axis=1))
-    _first_poses(cameras, model, uv, seen, [list(q) for q in squares], todo, R, p, problems)
-    ok = np.array([not problem for problem in problems], dtype=bool)
-    R[~ok], p[~ok] = np.nan, np.nan
-    n_seen = seen.sum(axis=(0, 2))
-    n_cameras = seen.any(axis=2).sum(axis=0)
-    rms = np.full(n, np.nan)
-    sd_p, sd_a = np.full((n, 3), np.nan), np.full((n, 3), np.nan)
-    if ok.any():
+        R0, p0 = (np.asarray(a, dtype=float) for a in initial)
+        if R0.shape != R.shape or p0.shape != p.shape:
+            raise GeometryError(f"initial poses must be (R, p) of shapes ({n}, 3, 3) and "
+                                f"({n}, 3); got {R0.shape} and {p0.shape}")
+        R[:], p[:] = R0, p0
+    visible = seen.any(axis=(0, 2))
+    problems = ["" if v else "a pose needs points seen by at least one camera"
+                for v in visible]
+    started = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(p).all(axis=1)
+    _first_poses(cameras, model, uv, seen, squares, visible & ~started, R, p, problems)
+    ok = np.flatnonzero([not problem for problem in problems])
+    stats = np.full((n, 7), np.nan)  # rms, sd of x, y, z, sd of yaw, pitch, roll
+    if ok.size:
         R[ok], p[ok], res, jac = _refine(cameras, model, uv[:, ok], seen[:, ok], R[ok], p[ok])
-        cost = np.sum(res.reshape(len(res), -1) ** 2, axis=1)
+        cost = np.sum(res.reshape(ok.size, -1) ** 2, axis=1)
         behind = ~np.isfinite(cost)
-        for i in np.flatnonzero(ok)[behind]:
+        for i in ok[behind]:
             problems[i] = "a seen point is behind a camera at the first pose"
-        dof = 2 * n_seen[ok] - 6
-        sigma2 = np.maximum(np.where(dof > 0, cost / np.maximum(dof, 1), 0.0),
-                            corner_sigma_px**2)
-        cov = sigma2[:, None, None] * _inverse(_normal(jac))
-        sd_p[ok] = np.sqrt(np.clip(np.diagonal(cov, axis1=1, axis2=2)[:, 3:], 0, None))
-        sd_a[ok] = _euler_sd(R[ok], cov[:, :3, :3])
-        rms[ok] = np.sqrt(cost / (2 * n_seen[ok]))
-        bad = np.flatnonzero(ok)[behind]
-        R[bad], p[bad], rms[bad], sd_p[bad], sd_a[bad] = np.nan, np.nan, np.nan, np.nan, np.nan
-    return PoseBatch(R, p, n_cameras, rms, sd_p, sd_a, tuple(problems))
+        fine = ~behind
+        n_seen = 2 * seen[:, ok[fine]].sum(axis=(0, 2))  # residuals
+        stats[ok[fine]] = _uncertainty(R[ok[fine]], jac[fine], cost[fine], n_seen,
+                                       corner_sigma_px)
+    failed = np.array([bool(problem) for problem in problems], dtype=bool)
+    R[failed], p[failed] = np.nan, np.nan
+    return PoseBatch(R, p, seen.any(axis=2).sum(axis=0), stats[:, 0], stats[:, 1:4],
+                     stats[:, 4:], tuple(problems))
 
 
-def _first_poses(cameras, model, uv, seen, squares, todo, R, p, problems) -> None:
-    """Fill ``R``, ``p`` of the frames ``todo``: Kabsch on triangulated points, else PnP."""
+def _uncertainty(R: NDArray, jac: NDArray, cost: NDArray, n_residuals: NDArray,
+                 corner_sigma_px: float) -> NDArray:
+    """RMS residual, sd of position and sd of yaw, pitch, roll, (N, 7), of fitted frames."""
+    dof = n_residuals - 6
+    sigma2 = np.maximum(np.where(dof > 0, cost / np.maximum(dof, 1), 0.0), corner_sigma_px**2)
+    cov = sigma2[:, None, None] * _inverse(_normal(jac))
+    sd_p = np.sqrt(np.clip(np.diagonal(cov, axis1=1, axis2=2)[:, 3:], 0, None))
+    singular = ~np.isfinite(cov).all(axis=(1, 2))
+    sd_a = np.where(singular[:, None], np.inf,
+                    _euler_sd(R, np.where(singular[:, None, None], 0.0, cov[:, :3, :3])))
+    return np.column_stack([np.sqrt(cost / n_residuals), sd_p, sd_a])
+
+
+def _first_poses(cameras: Sequence[Camera], model: NDArray, uv: NDArray, seen: NDArray,
+                 squares: list[list[int]], todo: NDArray, R: NDArray, p: NDArray,
+                 problems: list[str]) -> None:
+    """Fill in place ``R``, ``p`` (or ``problems``) of the frames ``todo`` (N,): Kabsch on
+    triangulated points, else PnP on the first square one camera sees whole."""
     todo = np.flatnonzero(todo)
     if len(cameras) >= 2 and todo.size:
         points = triangulate(cameras, uv[:, todo].reshape(len(cameras), -1, 2))
@@ -265,7 +291,8 @@ def _first_poses(cameras, model, uv, seen, squares, todo, R, p, problems) -> Non
             problems[i] = err.message
 
 
-def _residuals(cameras, model, uv, seen, R, p) -> tuple[NDArray, NDArray]:
+def _residuals(cameras: Sequence[Camera], model: NDArray, uv: NDArray, seen: NDArray,
+               R: NDArray, p: NDArray) -> tuple[NDArray, NDArray]:
     """Residuals (N, C, P, 2) and their Jacobian (N, C, P, 2, 6) in the pose's tangent
     (rotation vector applied on the right, then translation); zero where unseen."""
     world = np.einsum("nij,pj->npi", R, model) + p[:, None]
@@ -288,7 +315,7 @@ def _residuals(cameras, model, uv, seen, R, p) -> tuple[NDArray, NDArray]:
 
 def _normal(jac: NDArray) -> NDArray:
     """``J^T J`` (N, 6, 6) of Jacobians (N, ..., 6)."""
-    flat = jac.reshape(len(jac), -1, 6)
+    flat = _rows(jac)
     return np.einsum("nki,nkj->nij", flat, flat)
 
 
@@ -306,47 +333,62 @@ def _inverse(A: NDArray) -> NDArray:
         return out
 
 
-def _refine(cameras, model, uv, seen, R, p) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+def _refine(cameras: Sequence[Camera], model: NDArray, uv: NDArray, seen: NDArray,
+            R: NDArray, p: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray]:
     """Levenberg-Marquardt from ``R``, ``p`` (N frames at once); returns the optimum's
     R, p, residuals and Jacobian (cost NaN where a seen point is behind a camera)."""
     R, p = R.copy(), p.copy()
     res, jac = _residuals(cameras, model, uv, seen, R, p)
     cost = np.sum(res.reshape(len(res), -1) ** 2, axis=1)
+    A, g = _normal(jac), _gradient(jac, res)
+    floor = 2 * seen.sum(axis=(0, 2)) * _RESIDUAL_FLOOR_PX**2
     damping = np.full(len(R), _DAMPING_START)
-    active = np.isfinite(cost)
+    active = np.isfinite(cost) & ~_converged(A, g, cost, floor)
     for _ in range(_MAX_STEPS):
         idx = np.flatnonzero(active)
         if idx.size == 0:
             break
-        A = _normal(jac[idx])
-        g = np.einsum("nki,nk->ni", jac[idx].reshape(idx.size, -1, 6),
-                      res[idx].reshape(idx.size, -1))
-        scale = np.maximum(np.diagonal(A, axis1=1, axis2=2), 1e-12 * A.trace(axis1=1,
-                                                                              axis2=2)[:, None])
-        # the decrease a full Gauss-Newton step promises, g^T A^-1 g: if nothing is left
-        # to gain, the frame has converged (a damped step's promise would stop it early)
-        gauss_newton = np.linalg.solve(A + 1e-12 * scale[:, :, None] * np.eye(6), g[..., None])
-        converged = np.einsum("ni,ni->n", g, gauss_newton[..., 0]) <= _FTOL * cost[idx]
-        active[idx[converged]] = False
-        keep = ~converged
-        idx, A, g, scale = idx[keep], A[keep], g[keep], scale[keep]
-        if idx.size == 0:
-            break
-        damped = A + (damping[idx, None] * scale)[:, :, None] * np.eye(6)
-        step = -np.linalg.solve(damped, g[..., None])[..., 0]
+        diagonal = _diagonal(A[idx])
+        damped = A[idx] + (damping[idx, None] * diagonal)[:, :, None] * np.eye(6)
+        step = -np.linalg.solve(damped, g[idx, :, None])[..., 0]
         R_try = R[idx] @ Rotation.from_rotvec(step[:, :3]).as_matrix()
         p_try = p[idx] + step[:, 3:]
         res_try, jac_try = _residuals(cameras, model, uv[:, idx], seen[:, idx], R_try, p_try)
         cost_try = np.sum(res_try.reshape(idx.size, -1) ** 2, axis=1)
         better = cost_try < cost[idx]  # False for NaN: a point went behind a camera
-        take = idx[better]
+        take, worse = idx[better], idx[~better]
         R[take], p[take], cost[take] = R_try[better], p_try[better], cost_try[better]
         res[take], jac[take] = res_try[better], jac_try[better]
-        damping[take] = np.maximum(damping[take] / 10, 1e-12)
-        worse = idx[~better]
+        A[take], g[take] = _normal(jac[take]), _gradient(jac[take], res[take])
+        damping[take] = np.maximum(damping[take] / 10, _TINY)
         damping[worse] *= 10
-        active[worse[damping[worse] > _DAMPING_MAX]] = False
+        active[take] = ~_converged(A[take], g[take], cost[take], floor[take])
+        active[worse[damping[worse] > _DAMPING_MAX]] = False  # no step lowers the cost
     return R, p, res, jac
+
+
+def _gradient(jac: NDArray, res: NDArray) -> NDArray:
+    """``J^T r`` (N, 6) of Jacobians (N, ..., 6) and residuals (N, ...)."""
+    return np.einsum("nki,nk->ni", _rows(jac), res.reshape(len(res), _rows(jac).shape[1]))
+
+
+def _rows(jac: NDArray) -> NDArray:
+    """Jacobians (N, ..., 6) as (N, rows, 6), also for N = 0."""
+    return jac.reshape(len(jac), int(np.prod(jac.shape[1:-1])), 6)
+
+
+def _diagonal(A: NDArray) -> NDArray:
+    """Diagonals (N, 6) of normal matrices, floored at ``_TINY`` of their mean."""
+    diagonal = np.diagonal(A, axis1=1, axis2=2)
+    return np.maximum(diagonal, _TINY * diagonal.mean(axis=1, keepdims=True))
+
+
+def _converged(A: NDArray, g: NDArray, cost: NDArray, floor: NDArray) -> NDArray:
+    """Frames (N,) where a full Gauss-Newton step, which would lower the cost by
+    ``g^T A^-1 g``, gains less than ``_FTOL`` of it, or the cost is at rounding level."""
+    regular = A + (_TINY * _diagonal(A))[:, :, None] * np.eye(6)
+    decrease = np.einsum("ni,ni->n", g, np.linalg.solve(regular, g[..., None])[..., 0])
+    return (decrease <= _FTOL * cost) | (cost <= floor)
 
 
 def estimate_pose(cameras: Mapping[str, Camera], sightings: Sequence[Sighting], *,

@@ -162,10 +162,14 @@ class PoseSolver:
         self.duplicates = 0
         self.solved: dict[int, tuple[list[dict], dict, list[str]]] = {}
         self.error: Exception | None = None  # of a fit during add_segment, raised by finish
+        self.unknown_cameras: set[str] = set()
 
     def add(self, detections: pd.DataFrame) -> None:
-        """Take detections in (any cameras and frames; none may come twice)."""
-        det = detections[detections.tag_id.isin(self.config.body.tag_ids)]
+        """Take detections in (any frames; none may come twice). Those of a camera without
+        a video and calibration here are left out, with one warning from :meth:`finish`."""
+        known = detections.camera.isin(list(self.calibrated))
+        self.unknown_cameras.update(detections.camera[~known].unique().tolist())
+        det = detections[known & detections.tag_id.isin(self.config.body.tag_ids)]
         corners = det[[f"{a}{i}" for i in range(4) for a in "uv"]].to_numpy().reshape(-1, 4, 2)
         trial_frame = det.frame.to_numpy() - np.array([self.config.offset(c)
                                                        for c in det.camera])
@@ -204,6 +208,9 @@ class PoseSolver:
             raise self.error
         warnings = ([f"{self.duplicates} duplicate tag IDs within single frames were ignored"]
                     if self.duplicates else [])
+        if self.unknown_cameras:
+            warnings.append("detections of camera(s) " + ", ".join(sorted(self.unknown_cameras))
+                            + " ignored: no video or calibration of them in this trial")
         self.solved.update(self._solve([f for f in range(self.n_frames)
                                         if f not in self.solved]))
         tag_rows, body_rows = [], []
