@@ -172,6 +172,9 @@ def test_reprojection_matches_detections(contents):
         errors = [np.abs(np.array(d[0][:4]) - np.array(r[0][:4])).max()
                   for d, r in zip(det, rep, strict=True) if d and r]
         assert errors and np.median(errors) < 1.0
+        axis = temporal[f"/world/cameras/{cam}/reprojection/axis"]["LineStrips2D:strips"]
+        lines = [strips for strips in axis.to_pylist() if strips]
+        assert lines and all(len(s) == 1 and len(s[0]) == 2 for s in lines)
 
 
 def _static(table: pa.Table, column: str):

@@ -250,20 +250,20 @@ def _log_reprojection(rec: rr.RecordingStream, cam: Camera, config: PipelineConf
     def project(points: NDArray) -> NDArray:
         return cam.project(points @ track.R.T + track.origin) + HALF_PIXEL
 
-    outlines = project(tags_track)                                      # (F, T, 4, 2)
-    axes = project(axis_track)                                          # (F, 2, 2)
-    strips: list[NDArray] = []
-    counts = np.zeros(len(frames), dtype=np.int64)
-    for k, f in enumerate(np.flatnonzero(valid)):
-        frame_strips = [s for s in _strips_closed(outlines[k]) if np.isfinite(s).all()]
-        if np.isfinite(axes[k]).all():
-            frame_strips.append(axes[k])
-        strips += frame_strips
-        counts[f] = len(frame_strips)
-    columns = rr.LineStrips2D.columns(strips=strips, colors=[REPROJECTION_COLOUR] * len(strips),
-                                      radii=[-1.0] * len(strips))
-    rec.send_columns(f"world/cameras/{cam.name}/reprojection",
-                     indexes=_time_index(frames, config.fps), columns=columns.partition(counts))
+    outlines = np.stack([_strips_closed(quads) for quads in project(tags_track)]).reshape(
+        -1, len(tags), 5, 2)                                            # (F, T, 5, 2)
+    axes = project(axis_track)[:, None]                                 # (F, 1, 2, 2)
+    # one entity per strip length: an array of equal strips is rerun's fast path
+    for entity, strips in (("reprojection", outlines), ("reprojection/axis", axes)):
+        finite = np.isfinite(strips).all(axis=(2, 3))                 # (F, strips per frame)
+        counts = np.zeros(len(frames), dtype=np.int64)
+        counts[valid] = finite.sum(axis=1)
+        kept = strips[finite]
+        columns = rr.LineStrips2D.columns(strips=kept, colors=[REPROJECTION_COLOUR] * len(kept),
+                                          radii=[-1.0] * len(kept))
+        rec.send_columns(f"world/cameras/{cam.name}/{entity}",
+                         indexes=_time_index(frames, config.fps),
+                         columns=columns.partition(counts))
 
 
 def _log_points(rec: rr.RecordingStream, entity: str, frames: NDArray, xyz: NDArray,
