@@ -45,6 +45,7 @@ def test_segments_decode_exactly_the_frames_of_a_full_pass(tmp_path):
     _noise_video(path, 60, keyframe_every=10)
     info = probe(path)
     assert info.keyframes[:1] == (0,) and len(info.keyframes) >= 5
+    assert info.codec == "h264" and "mp4" in info.container
     segments = keyframe_segments(info, 15)
     assert len(segments) >= 2 and all(start in info.keyframes for start, _ in segments)
     full = [(i, f.copy()) for i, f in iter_frames(path)]

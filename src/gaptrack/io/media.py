@@ -43,7 +43,8 @@ class MediaInfo:
     ones included; ``dropped`` lists the indices with no stored frame (a video whose
     timestamps jump) and ``fps`` is the stream's rate from its timestamps. ``keyframes``
     are the indices a decoder can start from (:func:`keyframe_segments`); empty when the
-    video has no usable timestamps.
+    video has no usable timestamps. ``codec`` and ``container`` are FFmpeg's names of the
+    video codec and the file format (``""`` for an image).
     """
 
     path: Path
@@ -54,6 +55,8 @@ class MediaInfo:
     is_video: bool
     dropped: tuple[int, ...] = ()
     keyframes: tuple[int, ...] = ()
+    codec: str = ""
+    container: str = ""
 
     @property
     def n_dropped(self) -> int:
@@ -164,6 +167,7 @@ def _probe(path: Path) -> MediaInfo:
     with _open_video(path) as container:
         stream = container.streams.video[0]
         width, height = stream.codec_context.width, stream.codec_context.height
+        names = {"codec": stream.codec_context.name, "container": container.format.name}
         fps = float(stream.guessed_rate or stream.average_rate or 0)
         n = stream.frames or (round(float(stream.duration * stream.time_base) * fps)
                               if stream.duration and fps else 0)
@@ -179,11 +183,11 @@ def _probe(path: Path) -> MediaInfo:
         with _open_video(path) as container:
             n = sum(1 for packet in container.demux(container.streams.video[0])
                     if packet.size)
-        return MediaInfo(path, n, fps, width, height, True)
+        return MediaInfo(path, n, fps, width, height, True, **names)
     n = int(clock.indices[-1]) + 1
     dropped = np.setdiff1d(np.arange(n), clock.indices)
     return MediaInfo(path, n, clock.fps, width, height, True, tuple(dropped.tolist()),
-                     tuple(clock.keyframes.tolist()))
+                     tuple(clock.keyframes.tolist()), **names)
 
 
 def keyframe_segments(info: MediaInfo, min_frames: int) -> list[tuple[int, int | None]]:

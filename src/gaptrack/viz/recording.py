@@ -39,6 +39,7 @@ from gaptrack.errors import InputError
 from gaptrack.geometry.camera import Camera
 from gaptrack.geometry.rotations import euler_to_matrix
 from gaptrack.io.atomic import atomic_path
+from gaptrack.io.media import probe
 
 APPLICATION_ID = "gaptrack"
 HALF_PIXEL = 0.5  # gaptrack pixel centres (integers) -> rerun pixel centres (+0.5)
@@ -160,11 +161,12 @@ def _video_bytes(path: Path, fps: float, workdir: Path) -> bytes:
     """The MP4's bytes when it holds H.264, else an H.264 re-encoding of it."""
     import av
 
+    info = probe(path)  # known from the trial's input checks
+    if info.codec == "h264" and "mp4" in info.container:
+        return path.read_bytes()
     try:
         with av.open(str(path)) as container:
             stream = container.streams.video[0]
-            if stream.codec_context.name == "h264" and "mp4" in container.format.name:
-                return path.read_bytes()
             out_path = workdir / f"{path.stem}.mp4"
             with av.open(str(out_path), mode="w", format="mp4") as out:
                 rate = Fraction(fps).limit_denominator(1000)
