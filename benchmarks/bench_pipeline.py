@@ -9,7 +9,8 @@ Run from the repository root (renders first; about an hour on 2 cores)::
    frames) is reconstructed by ``reconstruct_session`` (detection, poses, kinematics,
    outcome, recording; the calibration is made once beforehand, as a session does) and,
    alternately in the same run, its videos are only decoded, with the same number of
-   worker processes. Medians of the repeats.
+   worker processes: whole videos (FFmpeg's threads), and keyframe segments as detection
+   cuts them (one thread each); the ratio is against the fastest. Medians of the repeats.
 2. **Scaling.** A ``--trials``-trial animal session (3 cameras, 1280x1024) reconstructed
    with ``jobs=1`` and ``jobs=2``, fresh output folders, alternately: by the ``gaptrack``
    command in a new process each time, and by the library in this process.
@@ -75,6 +76,26 @@ def _decode(path: Path) -> int:
     return sum(1 for _ in iter_frames(path))
 
 
+def _decode_segment(unit: tuple[str, tuple[int, int | None]]) -> int:
+    """Decode one keyframe segment of a video with gaptrack's reader, on one thread (as a
+    detection worker does)."""
+    from gaptrack.io.media import iter_frames, set_decode_threads
+
+    set_decode_threads(1)
+    path, segment = unit
+    return sum(1 for _ in iter_frames(path, *segment))
+
+
+def _segments(videos: list[Path]) -> list[tuple[str, tuple[int, int | None]]]:
+    """The videos' keyframe segments, as detection cuts them, in order of their start."""
+    from gaptrack.io.media import keyframe_segments, probe
+    from gaptrack.tags.scan import DetectOptions
+
+    units = [(str(v), s) for v in videos
+             for s in keyframe_segments(probe(v), DetectOptions().segment_frames)]
+    return sorted(units, key=lambda unit: unit[1][0])
+
+
 def _decode_opencv(path: Path) -> int:
     """Decode with OpenCV's VideoCapture (BGR frames), as OpenCV-based tools do."""
     import cv2
@@ -86,14 +107,15 @@ def _decode_opencv(path: Path) -> int:
     return n
 
 
-def _decode_all(decode, videos: list[Path], jobs: int) -> float:
+def _decode_all(decode, items: list, jobs: int) -> float:
+    """Seconds to ``decode`` every item (a video or a segment) with ``jobs`` processes."""
     t0 = time.perf_counter()
     if jobs <= 1:
-        for v in videos:
-            decode(v)
+        for item in items:
+            decode(item)
     else:
-        with ProcessPoolExecutor(min(jobs, len(videos))) as pool:
-            list(pool.map(decode, videos))
+        with ProcessPoolExecutor(min(jobs, len(items))) as pool:
+            list(pool.map(decode, items))
     return time.perf_counter() - t0
 
 
@@ -119,11 +141,14 @@ def end_to_end(base: Path, frames: int, jobs: int, repeats: int = 3) -> str:
     calib_s, _ = _reconstruct(config, base / "e2e-calib", None, jobs, recording=False)
     calibration = base / "e2e-calib" / "calibration.parquet"
     videos = sorted((session / "trials" / "robot").glob("*.mp4"))
+    segments = _segments(videos)
     runs: dict[str, list[float]] = {}
     for _ in range(repeats):  # interleaved, so drifts in machine load hit every row alike
-        for name, decode, workers in (("ours", _decode, jobs), ("ours1", _decode, 1),
-                                      ("cv", _decode_opencv, jobs), ("cv1", _decode_opencv, 1)):
-            runs.setdefault(name, []).append(_decode_all(decode, videos, workers))
+        for name, decode, items, workers in (
+                ("ours", _decode, videos, jobs), ("ours1", _decode, videos, 1),
+                ("ours_seg", _decode_segment, segments, jobs),
+                ("cv", _decode_opencv, videos, jobs), ("cv1", _decode_opencv, videos, 1)):
+            runs.setdefault(name, []).append(_decode_all(decode, items, workers))
         runs.setdefault("full", []).append(
             _reconstruct(config, base / "e2e-out", calibration, jobs)[0])
         runs.setdefault("norec", []).append(
@@ -132,9 +157,11 @@ def end_to_end(base: Path, frames: int, jobs: int, repeats: int = 3) -> str:
             _reconstruct(config, base / "e2e-out24", calibration, jobs,
                          min_side_px=FAST_MIN_SIDE_PX)[0])
     t = {k: float(np.median(v)) for k, v in runs.items()}
-    ours, cv = min(t["ours"], t["ours1"]), min(t["cv"], t["cv1"])
+    ours, cv = min(t["ours"], t["ours1"], t["ours_seg"]), min(t["cv"], t["cv1"])
     rows = [(f"decode only, gaptrack's reader (luma), {jobs} workers", t["ours"]),
             ("decode only, gaptrack's reader (luma), one process", t["ours1"]),
+            (f"decode only, gaptrack's reader (luma), keyframe segments, {jobs} workers of "
+             "one thread", t["ours_seg"]),
             (f"decode only, OpenCV VideoCapture (BGR), {jobs} workers", t["cv"]),
             ("decode only, OpenCV VideoCapture (BGR), one process", t["cv1"]),
             ("**reconstruct, with recording**", t["full"]),
