@@ -439,7 +439,7 @@ def _slurm_partition() -> str | None:
     """The default partition of a SLURM cluster that answers ``sinfo``, else None."""
     try:
         listing = subprocess.run(["sinfo", "-h", "-o", "%P"], capture_output=True, text=True,
-                                 timeout=10, check=True).stdout.split()
+                                 timeout=5, check=True).stdout.split()
     except (OSError, subprocess.SubprocessError):
         return None
     marked = [name[:-1] for name in listing if name.endswith("*")]
