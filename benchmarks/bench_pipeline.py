@@ -37,9 +37,11 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from datetime import date
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -81,9 +83,12 @@ def _decode_segment(unit: tuple[str, tuple[int, int | None]]) -> int:
     detection worker does)."""
     from gaptrack.io.media import iter_frames, set_decode_threads
 
-    set_decode_threads(1)
-    path, segment = unit
-    return sum(1 for _ in iter_frames(path, *segment))
+    previous = set_decode_threads(1)
+    try:
+        path, segment = unit
+        return sum(1 for _ in iter_frames(path, *segment))
+    finally:
+        set_decode_threads(previous)
 
 
 def _segments(videos: list[Path]) -> list[tuple[str, tuple[int, int | None]]]:
@@ -107,7 +112,7 @@ def _decode_opencv(path: Path) -> int:
     return n
 
 
-def _decode_all(decode, items: list, jobs: int) -> float:
+def _decode_all(decode: Callable[[Any], int], items: list, jobs: int) -> float:
     """Seconds to ``decode`` every item (a video or a segment) with ``jobs`` processes."""
     t0 = time.perf_counter()
     if jobs <= 1:
@@ -171,7 +176,7 @@ def end_to_end(base: Path, frames: int, jobs: int, repeats: int = 3) -> str:
     sides = _tag_sides(base / "e2e-out" / "robot" / "detections.parquet")
     return "\n".join([
         f"Robot trial, 3 cameras x {frames} frames, 1920x1080, jobs={jobs}, "
-        f"{repeats} interleaved repeats, medians; each ratio is against the faster way of "
+        f"{repeats} interleaved repeats, medians; each ratio is against the fastest way of "
         "decoding with that reader:",
         "",
         "| | s | vs decode, gaptrack's reader | vs decode, OpenCV |",
@@ -280,6 +285,7 @@ def scaling(session: Path, base: Path, repeats: int = 5) -> str:
 _MEMORY_SCRIPT = """
 import resource, sys
 from pathlib import Path
+from typing import Any
 from gaptrack.config import load_config
 from gaptrack.session import reconstruct_session
 reconstruct_session(load_config(sys.argv[1]), Path(sys.argv[2]),
@@ -336,6 +342,7 @@ def _inject_faults(session: Path, faulty: Path) -> dict[str, str]:
 _KILLED_SCRIPT = """
 import sys
 from pathlib import Path
+from typing import Any
 from gaptrack.config import load_config
 from gaptrack.session import reconstruct_session
 reconstruct_session(load_config(sys.argv[1]), Path(sys.argv[2]),

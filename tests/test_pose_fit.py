@@ -136,10 +136,14 @@ def test_noise_free_frames_use_the_corner_noise_floor():
     np.testing.assert_allclose(coarse.sd_angles_rad, 3 * fine.sd_angles_rad, rtol=1e-9)
 
 
-def test_a_degenerate_frame_has_infinite_uncertainty():
-    """Collinear model points seen by one camera leave the pose undetermined: the fit
-    still ends, and every standard deviation is infinite rather than NaN."""
-    line = np.array([[0.0, 0.0, 0.0], [0.01, 0.0, 0.0], [0.02, 0.0, 0.0], [0.03, 0.0, 0.0]])
+@pytest.mark.parametrize("direction, offset", [((1.0, 0.0, 0.0), (0.0, 0.0, 0.0)),
+                                               ((1.0, 0.5, 0.2), (0.005, -0.003, 0.002))])
+def test_a_degenerate_frame_has_infinite_uncertainty(direction, offset):
+    """Collinear model points seen by one camera leave the pose undetermined (along a
+    model axis, where the normal matrix is exactly singular, or oblique, where it is
+    singular but for rounding): the fit still ends, and every standard deviation is
+    infinite, neither NaN nor a finite number."""
+    line = np.asarray(offset) + np.outer([0.0, 0.01, 0.02, 0.03], direction)
     R, p = np.eye(3), np.array([0.3, 0.0, 0.03])
     uv = _observe(R, p, np.random.default_rng(1), sigma_px=0.0, model=line)[:1, None]
     batch = fit_poses(CAMERAS[:1], line, uv, initial=(R[None], p[None]))

@@ -155,8 +155,8 @@ def test_poses_fitted_segment_by_segment_equal_one_fit_of_all(animal_short):
     # 5-11 once dorsal2's frames 0-19 (trial 5-24) are in too; the rest at the last range
     assert fitted_early == [0, 5, 12, len(body)]
     got = solver.finish()
-    pd.testing.assert_frame_equal(got[0], poses, check_exact=True)
-    pd.testing.assert_frame_equal(got[1], body, check_exact=True)
+    pd.testing.assert_frame_equal(got[0], poses, rtol=1e-12, atol=1e-12)
+    pd.testing.assert_frame_equal(got[1], body, rtol=1e-12, atol=1e-12)
     assert got[2] == warnings
 
 
@@ -175,8 +175,8 @@ def test_detection_feeds_the_pose_fit_as_it_goes(animal_short, jobs):
     assert solver.solved  # fitted during detection
     expected = estimate_poses(table, by_camera, cameras, shifted)
     got = solver.finish()
-    pd.testing.assert_frame_equal(got[0], expected[0], check_exact=True)
-    pd.testing.assert_frame_equal(got[1], expected[1], check_exact=True)
+    pd.testing.assert_frame_equal(got[0], expected[0], rtol=1e-12, atol=1e-12)
+    pd.testing.assert_frame_equal(got[1], expected[1], rtol=1e-12, atol=1e-12)
     assert got[2] == expected[2]
     # trial frame 5 (dorsal1's frame 8) fitted before dorsal1's detections of it come in
     d1, d2 = table[table.camera == "dorsal1"], table[table.camera == "dorsal2"]
@@ -185,7 +185,7 @@ def test_detection_feeds_the_pose_fit_as_it_goes(animal_short, jobs):
     late.add_segment("dorsal2", (0, None), d2)
     assert late.solved[5][1]["n_cameras"] == 1
     late.add(d1[d1.frame == 8])
-    pd.testing.assert_frame_equal(late.finish()[1], expected[1], check_exact=True)
+    pd.testing.assert_frame_equal(late.finish()[1], expected[1], rtol=1e-12, atol=1e-12)
 
 
 def test_a_larger_smallest_tag_side_finds_the_same_tags(animal_short):

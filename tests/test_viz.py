@@ -106,7 +106,8 @@ def test_entities_and_rows_per_frame(trial, contents):
     cams = trial["cfg"].cameras
     per_frame = ["/world/body/shape", "/world/body/axes", "/world/com", "/world/head",
                  "/world/tags"] + [f"/world/cameras/{c}/{k}" for c in cams
-                                   for k in ("detections", "reprojection", "video")]
+                                   for k in ("detections", "reprojection",
+                                             "reprojection/axis", "video")]
     for entity in per_frame:
         assert entity in temporal, entity
         assert temporal[entity].num_rows == N_FRAMES, entity
@@ -120,6 +121,26 @@ def test_entities_and_rows_per_frame(trial, contents):
         assert f"/plots/{name}" in temporal
     time = temporal["/world/com"]["time"].cast(pa.int64()).to_numpy()
     np.testing.assert_array_equal(time, np.round(np.arange(N_FRAMES) / trial["cfg"].fps * 1e9))
+
+
+def test_a_body_never_posed_still_gives_a_recording(trial, tmp_path):
+    """A trial whose body was never seen (every body row NaN) is recorded with empty
+    per-frame reprojections, not an error."""
+    import dataclasses
+
+    result = trial["result"]
+    body = result.body.copy()
+    body.loc[:, [c for c in body.columns if c.endswith("_m") or c.endswith("_deg")]] = np.nan
+    body["n_cameras"] = 0
+    blind = dataclasses.replace(result, body=body)
+    path = write_recording(tmp_path / "blind.rrd", cameras=trial["cameras"], config=trial["cfg"],
+                           videos=trial["videos"], result=blind, trial_name="blind",
+                           gap_length_m=0.04)
+    temporal, _ = _chunks(path)
+    for cam in trial["cfg"].cameras:
+        for entity in ("reprojection", "reprojection/axis"):
+            strips = temporal[f"/world/cameras/{cam}/{entity}"]["LineStrips2D:strips"]
+            assert all(not s for s in strips.to_pylist())
 
 
 def test_body_values_equal_the_table(trial, contents):

@@ -45,12 +45,15 @@ _FTOL = 1e-12
 """A frame has converged when a full Gauss-Newton step would lower its cost by less than
 this fraction: its pose is then within about 1e-5 standard deviations of the optimum
 (``sqrt(_FTOL * dof)``), and the fraction stays well above rounding (about 1e-14)."""
-_RESIDUAL_FLOOR_PX = 1e-9
-"""... or when its residuals are at rounding level (noise-free points)."""
+_RESIDUAL_FLOOR_PX = 1e-7
+"""A frame has converged, too, when its RMS residual is below this (noise-free points,
+where the relative test above would wait for rounding)."""
 _DAMPING_START, _DAMPING_MAX = 1e-3, 1e12
 _TINY = 1e-12
-"""Relative floor of the normal matrix's diagonal: a degenerate frame (e.g. collinear
-points) still gets a finite step."""
+"""Relative floor of the normal matrix's diagonal, so a degenerate frame (e.g. collinear
+points) still gets a finite step; also the floor of the damping."""
+_SINGULAR = 1e-12
+"""Eigenvalue ratio below which a normal matrix counts as singular (see ``_inverse``)."""
 
 
 @dataclass(frozen=True)
@@ -320,17 +323,17 @@ def _normal(jac: NDArray) -> NDArray:
 
 
 def _inverse(A: NDArray) -> NDArray:
-    """Inverses of (N, 6, 6); ``inf`` for a singular one."""
-    try:
-        return np.linalg.inv(A)
-    except np.linalg.LinAlgError:
-        out = np.full_like(A, np.inf)
-        for i, a in enumerate(A):
-            try:
-                out[i] = np.linalg.inv(a)
-            except np.linalg.LinAlgError:
-                pass
-        return out
+    """Inverses of normal matrices (N, 6, 6); ``inf`` for a singular one: scaled to a unit
+    diagonal (so the units of rotation and translation do not matter), its smallest
+    eigenvalue is below ``_SINGULAR`` of its largest (a pose the points do not fix)."""
+    diagonal = np.sqrt(np.clip(np.diagonal(A, axis1=1, axis2=2), 0, None))
+    positive = (diagonal > 0).all(axis=1)
+    scale = np.where(positive[:, None], diagonal, 1.0)
+    eigen = np.linalg.eigvalsh(A / (scale[:, :, None] * scale[:, None, :]))  # ascending
+    regular = positive & (eigen[:, 0] > _SINGULAR * eigen[:, -1])
+    out = np.full_like(A, np.inf)
+    out[regular] = np.linalg.inv(A[regular])
+    return out
 
 
 def _refine(cameras: Sequence[Camera], model: NDArray, uv: NDArray, seen: NDArray,

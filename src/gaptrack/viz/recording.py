@@ -252,7 +252,7 @@ def _log_reprojection(rec: rr.RecordingStream, cam: Camera, config: PipelineConf
     def project(points: NDArray) -> NDArray:
         return cam.project(points @ track.R.T + track.origin) + HALF_PIXEL
 
-    outlines = np.stack([_strips_closed(quads) for quads in project(tags_track)]).reshape(
+    outlines = _strips_closed(project(tags_track).reshape(-1, 4, 2)).reshape(
         -1, len(tags), 5, 2)                                            # (F, T, 5, 2)
     axes = project(axis_track)[:, None]                                 # (F, 1, 2, 2)
     # one entity per strip length: an array of equal strips is rerun's fast path
