@@ -449,7 +449,8 @@ def _slurm_partition() -> str | None:
 def test_slurm_cluster_matches_local_run(request, tmp_path):
     """On a real SLURM cluster (run where ``sinfo`` answers; the base temporary folder must
     be on a file system the nodes share, e.g. ``pytest --basetemp=/shared/tmp``), the
-    session runs as SLURM jobs through dask-jobqueue and gives the local run's tables."""
+    session runs as SLURM jobs through dask-jobqueue and gives the local run's tables.
+    On a busy cluster it waits for its two jobs to start."""
     pytest.importorskip("dask_jobqueue")
     partition = _slurm_partition()
     if partition is None:
