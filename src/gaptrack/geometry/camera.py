@@ -136,13 +136,7 @@ class Camera:
         ``K[0, 1]``, which OpenCV ignores.
         """
         xc = self.to_camera(points_world)
-        flat = np.ascontiguousarray(xc.reshape(-1, 1, 3))
-        uv = cv2.projectPoints(flat, _ZERO3, _ZERO3, self._k_no_skew, self.dist)[0]
-        uv = uv.reshape(*xc.shape[:-1], 2)
-        if self.K[0, 1] != 0.0:
-            uv[..., 0] += self.K[0, 1] * (uv[..., 1] - self.K[1, 2]) / self.K[1, 1]
-        uv[xc[..., 2] <= 0] = np.nan
-        return uv
+        return self._pixels(xc)[0].reshape(*xc.shape[:-1], 2)
 
     def project_with_jacobian(self, points_world: ArrayLike
                               ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -157,6 +151,14 @@ class Camera:
             lens model (OpenCV's analytic Jacobian).
         """
         xc = self.to_camera(points_world)
+        uv, duv_dxc = self._pixels(xc)
+        shape = xc.shape[:-1]
+        return uv.reshape(*shape, 2), (duv_dxc @ self.R).reshape(*shape, 2, 3)
+
+    def _pixels(self, xc: NDArray[np.float64]
+                ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Pixels (M, 2) of camera-frame points (..., 3), NaN behind the camera, and their
+        derivatives by the camera-frame point (M, 2, 3)."""
         flat = np.ascontiguousarray(xc.reshape(-1, 1, 3))
         uv, jac = cv2.projectPoints(flat, _ZERO3, _ZERO3, self._k_no_skew, self.dist)
         uv = uv.reshape(-1, 2)
@@ -166,9 +168,8 @@ class Camera:
             shear = self.K[0, 1] / self.K[1, 1]
             uv[:, 0] += shear * (uv[:, 1] - self.K[1, 2])
             duv_dxc[:, 0] += shear * duv_dxc[:, 1]
-        uv[xc.reshape(-1, 3)[:, 2] <= 0] = np.nan
-        shape = xc.shape[:-1]
-        return uv.reshape(*shape, 2), (duv_dxc @ self.R).reshape(*shape, 2, 3)
+        uv[flat[:, 0, 2] <= 0] = np.nan
+        return uv, duv_dxc
 
     def normalized_to_pixels(self, xy: ArrayLike) -> NDArray[np.float64]:
         """Distorted normalised coordinates (..., 2) to pixels (..., 2)."""

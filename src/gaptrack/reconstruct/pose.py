@@ -372,7 +372,8 @@ def _refine(cameras: Sequence[Camera], model: NDArray, uv: NDArray, seen: NDArra
 
 def _gradient(jac: NDArray, res: NDArray) -> NDArray:
     """``J^T r`` (N, 6) of Jacobians (N, ..., 6) and residuals (N, ...)."""
-    return np.einsum("nki,nk->ni", _rows(jac), res.reshape(len(res), _rows(jac).shape[1]))
+    rows = _rows(jac)
+    return np.einsum("nki,nk->ni", rows, res.reshape(rows.shape[:2]))
 
 
 def _rows(jac: NDArray) -> NDArray:
