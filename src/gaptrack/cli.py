@@ -145,6 +145,10 @@ def detect(
     """Detect BEEtags in every frame of images and videos."""
     import json
 
+    from gaptrack.workers import start_workers
+
+    if jobs != 1:  # the workers' imports overlap the ones below
+        start_workers()
     from gaptrack.io.atomic import check_writable
     from gaptrack.io.tables import DETECTIONS, write_table
     from gaptrack.tags.run import DetectOptions, detect_files, read_id_file
@@ -410,6 +414,10 @@ def reconstruct(
     force: Annotated[bool, typer.Option("--force", help="Overwrite existing results.")] = False,
 ) -> None:
     """Detect tags and reconstruct tag and body poses (track frame): one trial, or a session."""
+    from gaptrack.workers import DETECTION_MODULES, TRIAL_MODULES, start_workers
+
+    if jobs != 1 and scheduler is None:  # the workers' imports overlap the ones below
+        start_workers(DETECTION_MODULES if videos else TRIAL_MODULES)
     from gaptrack.calibration import read_calibration
     from gaptrack.config import load_config
     from gaptrack.io.atomic import check_writable

@@ -1,7 +1,7 @@
 """Running independent tasks (a session's trials) in parallel: local processes or Dask.
 
-Locally, tasks run in :func:`gaptrack.workers.run_in_pool` (spawned worker processes
-that die with the run, the pool :func:`gaptrack.tags.run.detect_files` uses too);
+Locally, tasks run in :func:`gaptrack.workers.run_in_pool` (worker processes that die
+with the run, the pool :func:`gaptrack.tags.run.detect_files` uses too);
 ``jobs=1`` runs them in this process. With a
 ``scheduler`` they run on a Dask cluster (``pip install "gaptrack[cluster]"``): the
 address of a running scheduler, ``"slurm"`` or ``"pbs"`` for a ``dask_jobqueue``

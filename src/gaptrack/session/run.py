@@ -39,6 +39,7 @@ from gaptrack.session.cache import (
 )
 from gaptrack.session.executor import Progress, plan_workers, run_tasks
 from gaptrack.session.stages import TrialReport, TrialTask, has_gap, run_trial, trial_outputs
+from gaptrack.workers import DETECTION_MODULES, TRIAL_MODULES, start_workers
 
 RUN_LOG = "run.log"
 CALIBRATION = "calibration.parquet"
@@ -204,7 +205,9 @@ def reconstruct_session(config: PipelineConfig, out: str | Path, *,
     if twice:
         raise ConfigError(f"trial name(s) used more than once: {', '.join(twice)}",
                           path=config.path, hint="each trial writes to OUT/<name>/")
-    _, inner = plan_workers(jobs, len(names), scheduler)
+    workers, inner = plan_workers(jobs, len(names), scheduler)
+    if scheduler is None and max(workers, inner) > 1:  # a pool of trials, or of detection
+        start_workers(TRIAL_MODULES if workers > 1 else DETECTION_MODULES)
     options = cluster_options(config) if scheduler in ("slurm", "pbs") else None
     check_writable(out / RUN_LOG, force=True)
     # one run per output folder: the checks and the clean-up below rely on it

@@ -1,7 +1,8 @@
 """The per-segment detection loop that worker processes run, apart from the table code.
 
 A worker imports only this module's light dependencies (numpy, OpenCV, PyAV), not
-pandas: spawning a worker then takes a third of the time. :mod:`gaptrack.tags.run`
+pandas: starting a worker (or the fork server, :mod:`gaptrack.workers`) then takes a
+third of the time. :mod:`gaptrack.tags.run`
 spreads segments over workers and builds the ``detections`` table.
 """
 

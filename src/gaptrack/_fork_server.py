@@ -1,0 +1,22 @@
+"""Imported by gaptrack's fork server only (see :mod:`gaptrack.workers`): ties its life to
+the process that started it.
+
+Workers forked from the server hold the pipe by which the server learns that its
+starter has ended, so the server would wait for them while they wait for it. On Linux
+the server therefore asks the kernel to SIGKILL it when its parent dies, which in turn
+kills the workers (each asks the same of the server). Importing this module anywhere
+else would do the same to that process, so nothing else imports it.
+"""
+
+import ctypes
+import os
+import signal
+import sys
+
+_PR_SET_PDEATHSIG = 1
+
+if sys.platform.startswith("linux"):
+    _parent = os.getppid()
+    ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+    if os.getppid() != _parent:  # the parent died before the request took effect
+        os._exit(1)
