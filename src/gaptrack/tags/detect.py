@@ -74,6 +74,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import cached_property
 from itertools import combinations
+from math import prod
 
 import cv2
 import numpy as np
@@ -86,12 +87,12 @@ __all__ = ["Detection", "detect", "to_grey"]
 
 _BLOCK = 13  # adaptive-threshold neighbourhood at the search scale, px
 _MIN_C = 4.5  # smallest adaptive-threshold offset, grey levels
-_SUB = np.array([-0.25, 0.0, 0.25])  # sample offsets inside a cell, cells
-_CENTRE = np.array([0.0])  # cell centres only (the cheap ring test)
+_SUB = (-0.25, 0.0, 0.25)  # sample offsets inside a cell, cells
 _EDGE_T = np.linspace(0.12, 0.88, 16)  # sample positions along a side (fraction)
 _PROFILE_U = np.linspace(-1.0, 1.0, 17)  # samples along each edge-normal profile
 _CONVERGED = 0.025  # corner step below which refinement stops, px (the next is ~4x less)
 _NEXT = np.array([1, 2, 3, 0])  # corner k+1 (side k joins corners k and k+1)
+_CORNERS = np.arange(4)
 _PREV = np.array([3, 0, 1, 2])  # corner k-1
 
 
@@ -469,7 +470,7 @@ def _apply(hom: NDArray[np.float64], pts: NDArray[np.float64]) -> NDArray[np.flo
     the per-quad call overhead would dominate.
     """
     shape = (len(hom), *pts.shape[1:])
-    per_quad = int(np.prod(pts.shape[1:-1]))
+    per_quad = prod(pts.shape[1:-1])
     if per_quad >= 256:
         flat = np.broadcast_to(pts, shape).reshape(len(hom), per_quad, 1, 2)
         return np.stack([cv2.perspectiveTransform(p, h) for p, h in zip(flat, hom, strict=True)]
@@ -521,22 +522,30 @@ _RING_WHITE[1:-1, 1:-1] = True
 _RING_WHITE[2:-2, 2:-2] = False
 
 
-def _cell_means(
-    grey: NDArray[np.uint8], quads: NDArray[np.float64], sub: NDArray[np.float64] = _SUB
-) -> NDArray[np.float64]:
-    """Mean of samples at offsets ``sub`` x ``sub`` around each cell centre, (N, 9, 9)."""
-    k = sub.size
-    g = (np.arange(TAG_CELLS)[:, None] + 0.5 + sub[None, :]).ravel()
+def _cell_grid(sub: tuple[float, ...]) -> NDArray[np.float64]:
+    """Sample points at offsets ``sub`` x ``sub`` around each cell centre, (1, 9k, 9k, 2)."""
+    g = (np.arange(TAG_CELLS)[:, None] + 0.5 + np.array(sub)[None, :]).ravel()
     gx, gy = np.meshgrid(g, g)
-    src = np.stack([gx, gy], axis=-1)[None]  # (1, 9k, 9k, 2)
-    vals = _sample(grey, _apply(_homographies(quads), src)).astype(np.float64)
+    return np.stack([gx, gy], axis=-1)[None]
+
+
+_CELL_GRID = _cell_grid(_SUB)  # 3 x 3 points in the central half of each cell
+_CENTRE_GRID = _cell_grid((0.0,))  # cell centres only (the cheap ring test)
+
+
+def _cell_means(
+    grey: NDArray[np.uint8], quads: NDArray[np.float64], grid: NDArray[np.float64] = _CELL_GRID
+) -> NDArray[np.float64]:
+    """Mean of the samples of each cell's points in ``grid`` (:func:`_cell_grid`), (N, 9, 9)."""
+    k = grid.shape[1] // TAG_CELLS
+    vals = _sample(grey, _apply(_homographies(quads), grid)).astype(np.float64)
     return vals.reshape(-1, TAG_CELLS, k, TAG_CELLS, k).mean(axis=(2, 4))
 
 
 def _plausible(grey: NDArray[np.uint8], quads: NDArray[np.float64]) -> NDArray[np.bool_]:
     """Cheap ring test on unrefined quads (N, 4, 2): most ring cells (centre samples) on
     the right side of the midpoint of the ring means."""
-    cells = _cell_means(grey, quads, _CENTRE)
+    cells = _cell_means(grey, quads, _CENTRE_GRID)
     black, white = cells[:, _RING_BLACK], cells[:, _RING_WHITE]
     thr = 0.5 * (black.mean(1) + white.mean(1))[:, None]
     return ((black < thr).mean(1) >= 0.75) & ((white > thr).mean(1) >= 0.75)
@@ -671,6 +680,8 @@ def _verify(
     return _decode(grey, quads, codebook, max_errors, sigma)
 
 
+_ROT90_CELLS = np.stack([np.rot90(np.arange(25).reshape(5, 5), r).ravel() for r in range(4)])
+"""Flat cell indices of a 5x5 code rotated by ``np.rot90(code, r)``, shape (4, 25)."""
 _UNSURE = 0.5
 """Cells whose mean lies within this many half-contrasts of the threshold are unsure."""
 _MAX_UNSURE = 6
@@ -720,27 +731,32 @@ def _decode(
     if idx.size == 0:
         return []
     code_margin = margin[idx, 2:-2, 2:-2]
-    bits = (code_margin > 0).astype(np.uint8)
-    decoded = codebook.decode_many(bits, max_errors)
-    found: list[tuple[float, int, Detection]] = []
-    printed = printed_code([dec.tag_id if dec.valid else 1 for dec in decoded])
-    for k, dec, m, cm, code in zip(idx, decoded, margin[idx], code_margin, printed, strict=True):
-        if not dec.valid:
-            continue
-        expected = np.rot90(code, dec.rotation)
-        signed = np.where(expected == 1, cm, -cm)
-        if dec.hamming and (signed.min() < -0.5 or ring_wrong[k]):
-            continue  # never flip a confidently read bit, nor any bit of a defective ring
-        if _ambiguous(codebook, cm > 0, cm, dec):
+    decoded = codebook.decode_many(code_margin > 0, max_errors)
+    use = np.array([dec.valid for dec in decoded])
+    if not use.any():
+        return []
+    idx, code_margin = idx[use], code_margin[use]
+    decoded = [dec for dec in decoded if dec.valid]
+    rotation = np.array([dec.rotation for dec in decoded])
+    hamming = np.array([dec.hamming for dec in decoded])
+    # the expected code in the read orientation, and each cell's margin toward it
+    expected = printed_code([dec.tag_id for dec in decoded]).reshape(-1, 25)
+    expected = np.take_along_axis(expected, _ROT90_CELLS[rotation], axis=1).reshape(-1, 5, 5)
+    signed = np.where(expected == 1, code_margin, -code_margin).min((1, 2))
+    ring_worst = np.minimum(-margin[idx][:, _RING_BLACK].max(1), margin[idx][:, _RING_WHITE].min(1))
+    quality = np.clip(0.5 + 0.5 * np.minimum(signed, ring_worst), 0, 1)
+    # never flip a confidently read bit, nor any bit of a defective ring
+    use = (hamming == 0) | ((signed >= -0.5) & (ring_wrong[idx] == 0))
+    unsure = (np.abs(code_margin) < _UNSURE).any((1, 2))
+    corners = quads[idx][np.arange(len(idx))[:, None], (_CORNERS[None] - rotation[:, None]) % 4]
+    side = _side_lengths(corners).mean(1)
+    centre = _diagonal_intersection(corners)
+    kept: list[int] = []
+    for j in sorted(range(len(idx)), key=lambda j: (quality[j], -hamming[j]), reverse=True):
+        if not use[j] or (unsure[j] and _ambiguous(codebook, code_margin[j] > 0,
+                                                   code_margin[j], decoded[j])):
             continue  # flipping uncertain bits would read as another tag or orientation
-        worst = min(float(signed.min()), float(-m[_RING_BLACK].max()), float(m[_RING_WHITE].min()))
-        corners = np.roll(quads[k], dec.rotation, axis=0)
-        det = Detection(dec.tag_id, corners, dec.hamming, float(np.clip(0.5 + 0.5 * worst, 0, 1)))
-        found.append((det.quality, -dec.hamming, det))
-    found.sort(key=lambda f: (f[0], f[1]), reverse=True)
-    kept: list[Detection] = []
-    for _, _, det in found:
-        side = np.linalg.norm(det.corners - np.roll(det.corners, -1, axis=0), axis=1).mean()
-        if all(np.linalg.norm(det.centre - o.centre) > 0.5 * side for o in kept):
-            kept.append(det)
-    return sorted(kept, key=lambda d: d.tag_id)
+        if all(np.hypot(*(centre[j] - centre[o])) > 0.5 * side[j] for o in kept):
+            kept.append(j)
+    return sorted((Detection(decoded[j].tag_id, corners[j], decoded[j].hamming,
+                             float(quality[j])) for j in kept), key=lambda d: d.tag_id)
