@@ -11,7 +11,15 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from gaptrack.io.media import MediaInfo, VideoWriter, iter_frames, keyframe_segments, probe
+from gaptrack.errors import InputError
+from gaptrack.io.media import (
+    MediaInfo,
+    VideoWriter,
+    iter_frames,
+    keyframe_segments,
+    probe,
+    probe_all,
+)
 from gaptrack.tags.run import DetectOptions, detect_files
 from tests.test_track import trial_frames  # noqa: F401  (fixture)
 
@@ -25,6 +33,18 @@ def _noise_video(path: Path, n: int, keyframe_every: int) -> list[np.ndarray]:
         for f in frames:
             writer.write(f)
     return frames
+
+
+def test_probing_several_files_gives_each_file_its_info_and_the_first_error(tmp_path):
+    good = [tmp_path / f"cam{k}.mp4" for k in range(3)]
+    for k, path in enumerate(good):
+        _noise_video(path, 4 + k, 2)
+    assert [info.n_frames for info in probe_all(good)] == [4, 5, 6]
+    bad = [tmp_path / "bad1.mp4", tmp_path / "bad2.mp4"]
+    for path in bad:
+        path.write_bytes(b"not a video")
+    with pytest.raises(InputError, match=r"bad1\.mp4"):
+        probe_all([good[0], bad[0], good[1], bad[1]])
 
 
 def test_frames_are_the_stored_limited_range_luma(tmp_path):

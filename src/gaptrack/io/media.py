@@ -16,7 +16,8 @@ without usable timestamps is indexed frame by frame.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import lru_cache, wraps
 from pathlib import Path
@@ -157,6 +158,16 @@ def probe(path: str | Path) -> MediaInfo:
     Results are remembered per file version (path, size, modification time).
     """
     return _probe(Path(path))
+
+
+def probe_all(paths: Iterable[str | Path]) -> list[MediaInfo]:
+    """:func:`probe` of several files at once, in threads (FFmpeg decodes without
+    Python's lock); the error of the first unreadable file, in the order given."""
+    paths = list(paths)
+    if len(paths) < 2:
+        return [probe(p) for p in paths]
+    with ThreadPoolExecutor(len(paths)) as pool:
+        return list(pool.map(probe, paths))
 
 
 @_per_file_version

@@ -25,7 +25,7 @@ from gaptrack.config import PipelineConfig
 from gaptrack.errors import InputError
 from gaptrack.geometry.camera import Camera
 from gaptrack.geometry.rotations import matrix_to_euler
-from gaptrack.io.media import probe
+from gaptrack.io.media import probe, probe_all
 from gaptrack.io.tables import BODY, POSES
 from gaptrack.reconstruct.pose import TagPose, fit_poses
 from gaptrack.tags.codebook import TAG_CORNERS
@@ -61,8 +61,8 @@ def check_inputs(videos: Sequence[Path], cameras: Sequence[Camera],
                          hint="name the videos after the calibrated cameras")
     warnings = []
     lengths = {}
-    for name, path in by_camera.items():
-        info = probe(path)
+    for (name, path), info in zip(by_camera.items(), probe_all(by_camera.values()),
+                                  strict=True):
         if info.dropped:
             warnings.append(f"camera {name}: {info.dropped_summary()}")
         cam = calibrated[name]

@@ -84,11 +84,19 @@ def to_int(codes: ArrayLike) -> NDArray[np.int64]:
     return (codes.reshape(*codes.shape[:-2], 25) * _WEIGHTS).sum(-1)
 
 
+def _usable(ids: NDArray[np.int64]) -> NDArray[np.bool_]:
+    """Whether each ID is valid: 1..MAX_ID, its code passing the check in exactly one
+    rotation."""
+    valid = (ids >= 1) & (ids <= MAX_ID)
+    valid[valid] = passes_check(rotations(encode(ids[valid]))).sum(-1) == 1
+    return valid
+
+
 @cache
 def _usable_ids() -> NDArray[np.int64]:
-    """IDs whose code passes the check in exactly one rotation."""
+    """Every valid ID (:func:`_usable`)."""
     ids = np.arange(1, MAX_ID + 1)
-    return ids[passes_check(rotations(encode(ids))).sum(-1) == 1]
+    return ids[_usable(ids)]
 
 
 def _greedy(min_distance: int, against_rotations: bool) -> NDArray[np.int64]:
@@ -217,7 +225,7 @@ class Codebook:
         ids = np.unique(np.asarray(ids, dtype=np.int64))
         if ids.size == 0:
             raise ConfigError(f"code list {name!r} is empty")
-        usable = np.isin(ids, _usable_ids())
+        usable = _usable(ids)  # not the table of all IDs: a worker builds few codebooks
         if not usable.all():
             bad = ", ".join(map(str, ids[~usable][:10]))
             raise ConfigError(
