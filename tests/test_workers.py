@@ -1,11 +1,18 @@
-"""gaptrack's worker pool: results, errors, progress messages, and the fork server's life."""
+"""gaptrack's worker pool: results, errors, progress messages, and its processes' lives."""
 
 import os
-import threading
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
 
 import pytest
 
 from gaptrack.workers import report, run_in_pool
+
+LINUX = sys.platform.startswith("linux")
 
 
 def _square(x: int) -> tuple[int, int]:
@@ -15,14 +22,9 @@ def _square(x: int) -> tuple[int, int]:
     return x * x, os.getpid()
 
 
-def _run(calls, workers=2):
-    messages = []
-    results = dict(run_in_pool(_square, calls, workers, messages.append))
-    return results, messages
-
-
 def test_pool_returns_results_errors_and_messages():
-    results, messages = _run([(k,) for k in (1, 2, -3, 4)])
+    messages = []
+    results = dict(run_in_pool(_square, [(k,) for k in (1, 2, -3, 4)], 2, messages.append))
     assert {k: r[0] for k, r in results.items() if not isinstance(r, BaseException)} == {
         0: 1, 1: 4, 3: 16}
     assert isinstance(results[2], ValueError) and "negative: -3" in str(results[2])
@@ -30,13 +32,64 @@ def test_pool_returns_results_errors_and_messages():
     assert all(r[1] != os.getpid() for r in results.values() if isinstance(r, tuple))
 
 
-@pytest.mark.skipif(not hasattr(os, "fork"), reason="workers are spawned here")
-def test_pool_works_after_the_thread_that_started_the_fork_server_ended():
-    # the server dies with the thread that started it; the next pool starts a new one
-    first: dict = {}
-    thread = threading.Thread(target=lambda: first.update(_run([(2,), (3,)])[0]))
-    thread.start()
-    thread.join()
-    assert {k: r[0] for k, r in first.items()} == {0: 4, 1: 9}
-    results, _ = _run([(5,), (6,)])
-    assert {k: r[0] for k, r in results.items()} == {0: 25, 1: 36}
+def _script(tmp_path: Path, body: str) -> Path:
+    path = tmp_path / "run.py"
+    path.write_text(textwrap.dedent("""
+        import os, sys, threading, time
+        from pathlib import Path
+        from gaptrack.workers import run_in_pool, start_workers
+
+        def slow(x, folder):
+            Path(folder, f"{os.getpid()}.pid").write_text("")
+            time.sleep(x)
+            return x
+
+        if __name__ == "__main__":
+        """) + textwrap.indent(textwrap.dedent(body), "    "))
+    return path
+
+
+def test_a_pool_survives_the_end_of_the_thread_that_started_the_fork_server(tmp_path):
+    # the kernel's parent-death signal follows the thread that forked: a server started
+    # by a short-lived thread would die with it, breaking the pools of the main thread
+    script = _script(tmp_path, """
+        def start_and_end():
+            start_workers()
+            time.sleep(1.5)  # the server has imported its modules: then the thread ends
+
+        thread = threading.Thread(target=start_and_end)
+        thread.start()
+        thread.join()
+        results = dict(run_in_pool(slow, [(0.5, sys.argv[1]), (0.5, sys.argv[1])], 2))
+        print(sorted(results.values()))
+        """)
+    out = subprocess.run([sys.executable, str(script), str(tmp_path)], capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[0.5, 0.5]"
+
+
+@pytest.mark.skipif(not LINUX, reason="workers are forked from a fork server on Linux only")
+def test_workers_of_a_fork_server_started_by_another_library_end_with_the_run(tmp_path):
+    # another library started the fork server, without gaptrack's parent-death request
+    script = _script(tmp_path, """
+        import multiprocessing as mp
+        from multiprocessing import forkserver
+        mp.get_context("forkserver").set_forkserver_preload([])
+        forkserver.ensure_running()
+        list(run_in_pool(slow, [(60, sys.argv[1]), (60, sys.argv[1])], 2))
+        """)
+    proc = subprocess.Popen([sys.executable, str(script), str(tmp_path)])
+    try:
+        deadline = time.monotonic() + 60
+        while len(list(tmp_path.glob("*.pid"))) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        pids = [int(p.stem) for p in tmp_path.glob("*.pid")]
+        assert len(pids) == 2, "the workers did not start"
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    deadline = time.monotonic() + 5
+    while any(Path(f"/proc/{pid}").exists() for pid in pids) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not any(Path(f"/proc/{pid}").exists() for pid in pids), "orphaned workers"

@@ -4,8 +4,9 @@ the process that started it.
 Workers forked from the server hold the pipe by which the server learns that its
 starter has ended, so the server would wait for them while they wait for it. On Linux
 the server therefore asks the kernel to SIGKILL it when its parent dies, which in turn
-kills the workers (each asks the same of the server). Importing this module anywhere
-else would do the same to that process, so nothing else imports it.
+kills the workers (each asks the same of the server, and checks that its parent is
+``SERVER_PID``). Importing this module anywhere else would do the same to that process,
+so nothing else imports it.
 """
 
 import ctypes
@@ -14,6 +15,8 @@ import signal
 import sys
 
 _PR_SET_PDEATHSIG = 1
+SERVER_PID = os.getpid()
+"""This fork server's process id (the parent of its workers)."""
 
 if sys.platform.startswith("linux"):
     _parent = os.getppid()

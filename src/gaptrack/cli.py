@@ -79,6 +79,18 @@ def tags_list(
     typer.echo("\n".join(map(str, code_list(list_name))))
 
 
+def _start_workers(jobs: int | None, kind: str) -> None:
+    """Start the workers' fork server now, so that its imports overlap the command's own;
+    each worker also re-imports this module (the ``gaptrack`` script's), so it is preloaded."""
+    import os
+
+    from gaptrack.workers import DETECTION_MODULES, TRIAL_MODULES, start_workers
+
+    if (jobs or os.cpu_count() or 1) > 1:
+        start_workers(("gaptrack.cli", *(TRIAL_MODULES if kind == "trials" else
+                                         DETECTION_MODULES)))
+
+
 def _progress_bar(description: str):
     """A rich progress bar on stderr; returns (context manager, callback(done, total))."""
     from rich.console import Console
@@ -145,10 +157,7 @@ def detect(
     """Detect BEEtags in every frame of images and videos."""
     import json
 
-    from gaptrack.workers import start_workers
-
-    if jobs != 1:  # the workers' imports overlap the ones below
-        start_workers()
+    _start_workers(jobs, "detection")
     from gaptrack.io.atomic import check_writable
     from gaptrack.io.tables import DETECTIONS, write_table
     from gaptrack.tags.run import DetectOptions, detect_files, read_id_file
@@ -414,10 +423,8 @@ def reconstruct(
     force: Annotated[bool, typer.Option("--force", help="Overwrite existing results.")] = False,
 ) -> None:
     """Detect tags and reconstruct tag and body poses (track frame): one trial, or a session."""
-    from gaptrack.workers import DETECTION_MODULES, TRIAL_MODULES, start_workers
-
-    if jobs != 1 and scheduler is None:  # the workers' imports overlap the ones below
-        start_workers(DETECTION_MODULES if videos else TRIAL_MODULES)
+    if scheduler is None:
+        _start_workers(jobs, "detection" if videos else "trials")
     from gaptrack.calibration import read_calibration
     from gaptrack.config import load_config
     from gaptrack.io.atomic import check_writable

@@ -1,20 +1,25 @@
 """gaptrack's worker-process pool, shared by detection (files) and sessions (trials).
 
-Workers are not forked from the calling process: rerun and Dask start threads there.
-Where the platform has it, they are forked from a *fork server*, a fresh single-threaded
-process started once per run (:func:`start_workers`) that imports the workers' modules
-(numpy, OpenCV, PyAV: 0.4 s of CPU) once; a worker is then a fork of it and starts in
-milliseconds instead of importing everything again. Elsewhere (Windows) workers are
-spawned.
+Workers are not forked from the calling process: rerun and Dask start threads there. On
+Linux they are forked from a *fork server*, a fresh process started once per run
+(:func:`start_workers`) that imports the workers' modules (numpy, OpenCV, PyAV: 0.4 s of
+CPU) once, while the caller goes on; a worker is then a fork of it and starts in
+milliseconds instead of importing everything again. Elsewhere workers are spawned
+(macOS: forking after numpy and OpenCV are loaded is unsafe there; Windows cannot fork).
+As with spawning, each worker runs the main script's top-level code (Python's
+``multiprocessing``), so scripts import heavy libraries under
+``if __name__ == "__main__":``.
 
 A worker must not outlive the process that started the pool: after a ``kill -9`` of a
 run, orphaned workers would go on writing into the output folder while the user re-runs.
 On Linux the fork server and each worker ask the kernel to SIGKILL them when their
 parent dies (``PR_SET_PDEATHSIG``; :mod:`gaptrack._fork_server`), so the kill reaches
-the workers through the server; elsewhere a worker still ends at its next task, when the
-pool's pipe to the dead process breaks. Workers use one OpenCV thread and one video-decoding
-thread: the pool already uses the cores. Progress goes back through one queue, created
-with the pool (:func:`report`).
+the workers through the server; should another library have started the fork server
+first, without that request, each worker instead watches the pool's process and exits
+within ``_POLL_S`` of its end. Elsewhere a worker still ends at its next task, when the
+pool's pipe to the dead process breaks. Workers use one OpenCV thread and one
+video-decoding thread: the pool already uses the cores. Progress goes back through one
+queue, created with the pool (:func:`report`).
 """
 
 from __future__ import annotations
@@ -23,25 +28,29 @@ import ctypes
 import os
 import signal
 import sys
+import threading
+import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, ThreadPoolExecutor, wait
 from typing import Any
 
 _PR_SET_PDEATHSIG = 1
 _POLL_S = 0.2
+_FORK = sys.platform.startswith("linux")
 DETECTION_MODULES = ("gaptrack.workers", "gaptrack.tags.scan")
 """What a detection worker imports (no pandas: see :mod:`gaptrack.tags.scan`)."""
 TRIAL_MODULES = (*DETECTION_MODULES, "gaptrack.session.stages")
 """What a worker running whole trials imports."""
 _queue: Any = None  # this worker's progress queue (set by _setup_worker)
+_starter: ThreadPoolExecutor | None = None  # the thread that starts the fork server
+_starter_lock = threading.Lock()
 
 
 def _context() -> Any:
-    """The multiprocessing context of gaptrack's pools: fork server, else spawn."""
+    """The multiprocessing context of gaptrack's pools: fork server on Linux, else spawn."""
     import multiprocessing as mp
 
-    method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
-    return mp.get_context(method)
+    return mp.get_context("forkserver" if _FORK else "spawn")
 
 
 def start_workers(modules: Iterable[str] = DETECTION_MODULES) -> None:
@@ -50,22 +59,30 @@ def start_workers(modules: Iterable[str] = DETECTION_MODULES) -> None:
     It imports ``modules`` in the background while the caller goes on, so a pool started
     later begins work at once: call this as early as a run knows that it will use a
     pool. Only the call that starts the server sets ``modules`` (a worker imports
-    anything else itself); the server also runs the main script's top-level code once,
-    as each spawned worker would. On Linux the server may end with the thread that
-    started it (:mod:`gaptrack._fork_server`); a later pool then starts a new one.
-    Does nothing where workers are spawned.
+    anything else itself). The server is started from one long-lived thread of this
+    process, as the kernel's parent-death signal follows the thread that forked, and it
+    keeps the environment variables and module versions of its start. Does nothing where
+    workers are spawned.
     """
-    ctx = _context()
-    if ctx.get_start_method() != "forkserver":
+    global _starter
+    if not _FORK:
         return
+    preload = ["gaptrack._fork_server", *modules]
+    with _starter_lock:
+        if _starter is None:
+            _starter = ThreadPoolExecutor(1, thread_name_prefix="gaptrack-fork-server")
+    _starter.submit(_ensure_server, preload).result()
+
+
+def _ensure_server(preload: list[str]) -> None:
     from multiprocessing import forkserver
 
-    ctx.set_forkserver_preload(["__main__", "gaptrack._fork_server", *modules])
+    _context().set_forkserver_preload(preload)
     forkserver.ensure_running()
 
 
 def _alive(pid: int) -> bool:
-    """Whether process ``pid`` exists and is ours."""
+    """Whether process ``pid`` exists and is ours (Linux)."""
     try:
         os.kill(pid, 0)
     except (ProcessLookupError, PermissionError):  # gone, or the pid was reused
@@ -73,17 +90,28 @@ def _alive(pid: int) -> bool:
     return True
 
 
+def _watch(pool_pid: int) -> None:
+    """Exit this worker soon after process ``pool_pid`` ends."""
+    while _alive(pool_pid):
+        time.sleep(_POLL_S)
+    os._exit(1)
+
+
 def _setup_worker(queue: Any, pool_pid: int) -> None:
     """Tie this worker's life to the process ``pool_pid`` that started the pool; one
     OpenCV and one decoding thread."""
     global _queue
     _queue = queue
-    if sys.platform.startswith("linux"):
+    if _FORK:
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
-    # this worker's parent (the fork server, or pool_pid itself) ends only after pool_pid:
-    # if pool_pid is alive now, the parent was alive when the request took effect
-    if not _alive(pool_pid):
+    guard = sys.modules.get("gaptrack._fork_server")
+    parent = os.getppid()
+    if parent == pool_pid or (guard is not None and parent == guard.SERVER_PID):
+        pass  # the parent, which dies with the pool's process, was alive at the request
+    elif guard is None and _FORK and _alive(pool_pid):
+        threading.Thread(target=_watch, args=(pool_pid,), daemon=True).start()
+    else:  # the parent died before the request took effect
         os._exit(1)
     import cv2
 

@@ -16,6 +16,7 @@ without usable timestamps is indexed frame by frame.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -166,7 +167,7 @@ def probe_all(paths: Iterable[str | Path]) -> list[MediaInfo]:
     paths = list(paths)
     if len(paths) < 2:
         return [probe(p) for p in paths]
-    with ThreadPoolExecutor(len(paths)) as pool:
+    with ThreadPoolExecutor(min(len(paths), os.cpu_count() or 1)) as pool:
         return list(pool.map(probe, paths))
 
 
