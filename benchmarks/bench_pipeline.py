@@ -7,7 +7,8 @@ Run from the repository root (renders first; about an hour on 2 cores)::
 
 1. **End to end vs decode.** A studio robot trial (3 cameras, 1920x1080, ``--frames``
    frames) is reconstructed by ``reconstruct_session`` (detection, poses, kinematics,
-   outcome, recording; the calibration is made once beforehand, as a session does) and,
+   outcome, recording; the calibration is made once beforehand, as a session does), in a
+   new process (the end-to-end figure) and warm in this one, and,
    alternately in the same run, its videos are only decoded, with the same number of
    worker processes: whole videos (FFmpeg's threads), and keyframe segments as detection
    cuts them (one thread each); the ratio is against the fastest. Medians of the repeats.
@@ -45,7 +46,7 @@ from typing import Any
 
 import numpy as np
 
-# gaptrack is imported inside the functions: gaptrack's spawned worker processes re-import
+# gaptrack is imported inside the functions: gaptrack's worker processes re-import
 # this script's top-level imports (Python's multiprocessing), and a run of the `gaptrack`
 # command does not make its workers import the session, synthesis and table code.
 
@@ -140,6 +141,31 @@ def _reconstruct(config: Path, out: Path, calibration: Path | None, jobs: int,
     return time.perf_counter() - t0, reports
 
 
+_FRESH = """
+import sys, time
+from pathlib import Path
+from gaptrack.config import load_config
+from gaptrack.session import reconstruct_session
+config, out, calibration, jobs = sys.argv[1:]
+cfg = load_config(config)
+t0 = time.perf_counter()
+reconstruct_session(cfg, Path(out), calibration=Path(calibration), jobs=int(jobs))
+print(time.perf_counter() - t0)
+"""
+
+
+def _fresh_reconstruct(config: Path, out: Path, calibration: Path, jobs: int) -> float:
+    """Seconds of ``reconstruct_session`` in a new Python process, from the call on (so with
+    its cold start: the fork server, the first probes, rerun's import), as a user's first
+    run; gaptrack's own import is not counted, nor is it in the decode rows."""
+    shutil.rmtree(out, ignore_errors=True)
+    done = subprocess.run([sys.executable, "-c", _FRESH, str(config), str(out),
+                           str(calibration), str(jobs)], capture_output=True, text=True)
+    if done.returncode != 0:
+        raise SystemExit(f"end-to-end run failed: {done.stderr.strip()[-300:]}")
+    return float(done.stdout.split()[-1])
+
+
 def end_to_end(base: Path, frames: int, jobs: int, repeats: int = 3) -> str:
     session = _render("robot", [("robot", frames)], base / "e2e", jobs)
     config = session / "session.toml"
@@ -154,6 +180,8 @@ def end_to_end(base: Path, frames: int, jobs: int, repeats: int = 3) -> str:
                 ("ours_seg", _decode_segment, segments, jobs),
                 ("cv", _decode_opencv, videos, jobs), ("cv1", _decode_opencv, videos, 1)):
             runs.setdefault(name, []).append(_decode_all(decode, items, workers))
+        runs.setdefault("fresh", []).append(
+            _fresh_reconstruct(config, base / "e2e-out", calibration, jobs))
         runs.setdefault("full", []).append(
             _reconstruct(config, base / "e2e-out", calibration, jobs)[0])
         runs.setdefault("norec", []).append(
@@ -169,10 +197,11 @@ def end_to_end(base: Path, frames: int, jobs: int, repeats: int = 3) -> str:
              "one thread", t["ours_seg"]),
             (f"decode only, OpenCV VideoCapture (BGR), {jobs} workers", t["cv"]),
             ("decode only, OpenCV VideoCapture (BGR), one process", t["cv1"]),
-            ("**reconstruct, with recording**", t["full"]),
-            ("reconstruct, --no-recording", t["norec"]),
-            (f"reconstruct, with recording, session.min_tag_side_px = {FAST_MIN_SIDE_PX:g}",
-             t["min24"])]
+            ("**reconstruct, with recording, in a new process**", t["fresh"]),
+            ("reconstruct, with recording, warm (again in this process)", t["full"]),
+            ("reconstruct, --no-recording, warm", t["norec"]),
+            (f"reconstruct, with recording, session.min_tag_side_px = {FAST_MIN_SIDE_PX:g}, "
+             "warm", t["min24"])]
     sides = _tag_sides(base / "e2e-out" / "robot" / "detections.parquet")
     return "\n".join([
         f"Robot trial, 3 cameras x {frames} frames, 1920x1080, jobs={jobs}, "
@@ -182,6 +211,9 @@ def end_to_end(base: Path, frames: int, jobs: int, repeats: int = 3) -> str:
         "| | s | vs decode, gaptrack's reader | vs decode, OpenCV |",
         "|---|---|---|---|",
         *[f"| {name} | {sec:.2f} | {sec / ours:.2f}x | {sec / cv:.2f}x |" for name, sec in rows],
+        "",
+        "The bold row is the end-to-end figure: a first run in a new process. A warm run "
+        "reuses the fork server, the probes and rerun, imported by the run before.",
         "",
         f"Tag sides in this trial: {sides.min():.0f} to {sides.max():.0f} px, so the "
         f"last row finds the same tags; the default searches down to 10 px.",
