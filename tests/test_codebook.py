@@ -69,6 +69,19 @@ def test_tag_image_layout():
     np.testing.assert_array_equal(img[3:8, 7], encode(2615)[4])
 
 
+@given(st.lists(st.tuples(st.sampled_from(list(code_list("master")[::11])),
+                         st.integers(0, 3)), min_size=1, max_size=8))
+def test_read_codes_are_the_printed_codes_as_read(reads):
+    book = Codebook.named("master")
+    ids, turns = zip(*reads, strict=True)
+    codes = book.read_codes(ids, turns)
+    assert codes.shape == (len(reads), 5, 5)
+    for code, tag_id, k in zip(codes, ids, turns, strict=True):
+        assert (code == np.rot90(printed_code(tag_id), k)).all()
+        decoded = book.decode(code.astype(np.uint8))
+        assert (decoded.tag_id, decoded.rotation, decoded.hamming) == (tag_id, k, 0)
+
+
 @given(st.sampled_from(list(code_list("rotation-safe")[::37])), st.integers(0, 3),
        st.integers(0, 24))
 def test_decode_any_rotation_with_one_bit_error(tag_id, k, flip):

@@ -303,6 +303,14 @@ class Codebook:
                 out.append(Decoded(int(self.ids[index]), rotation, found[1]))
         return out
 
+    def read_codes(self, tag_ids: ArrayLike, rotations: ArrayLike) -> NDArray[np.bool_]:
+        """The 5x5 codes of IDs of this codebook as read in orientations ``rotations`` (the
+        :attr:`Decoded.rotation` of a read: ``np.rot90(printed_code(id), rotation)``),
+        shape (N, 5, 5); one table lookup, for decoding many reads at once."""
+        index = np.searchsorted(self.ids, np.asarray(tag_ids, dtype=np.int64))
+        codes = self._rotated[index, np.asarray(rotations, dtype=np.int64)]
+        return ((codes[:, None] >> np.arange(24, -1, -1)) & 1).astype(bool).reshape(-1, 5, 5)
+
     def exact(self, code: int) -> tuple[int, int] | None:
         """``(tag_id, rotation)`` of a 25-bit read code that is exactly a codeword, else None."""
         hit = self._lookup().get(int(code))

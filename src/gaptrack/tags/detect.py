@@ -81,7 +81,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gaptrack.errors import ConfigError, InputError
-from gaptrack.tags.codebook import TAG_CELLS, Codebook, printed_code
+from gaptrack.tags.codebook import TAG_CELLS, Codebook
 
 __all__ = ["Detection", "detect", "to_grey"]
 
@@ -680,8 +680,6 @@ def _verify(
     return _decode(grey, quads, codebook, max_errors, sigma)
 
 
-_ROT90_CELLS = np.stack([np.rot90(np.arange(25).reshape(5, 5), r).ravel() for r in range(4)])
-"""Flat cell indices of a 5x5 code rotated by ``np.rot90(code, r)``, shape (4, 25)."""
 _UNSURE = 0.5
 """Cells whose mean lies within this many half-contrasts of the threshold are unsure."""
 _MAX_UNSURE = 6
@@ -739,10 +737,9 @@ def _decode(
     decoded = [dec for dec in decoded if dec.valid]
     rotation = np.array([dec.rotation for dec in decoded])
     hamming = np.array([dec.hamming for dec in decoded])
-    # the expected code in the read orientation, and each cell's margin toward it
-    expected = printed_code([dec.tag_id for dec in decoded]).reshape(-1, 25)
-    expected = np.take_along_axis(expected, _ROT90_CELLS[rotation], axis=1).reshape(-1, 5, 5)
-    signed = np.where(expected == 1, code_margin, -code_margin).min((1, 2))
+    # each cell's margin toward the expected code, in the read orientation
+    expected = codebook.read_codes([dec.tag_id for dec in decoded], rotation)
+    signed = np.where(expected, code_margin, -code_margin).min((1, 2))
     ring_worst = np.minimum(-margin[idx][:, _RING_BLACK].max(1), margin[idx][:, _RING_WHITE].min(1))
     quality = np.clip(0.5 + 0.5 * np.minimum(signed, ring_worst), 0, 1)
     # never flip a confidently read bit, nor any bit of a defective ring
