@@ -80,6 +80,8 @@ def test_read_codes_are_the_printed_codes_as_read(reads):
         assert (code == np.rot90(printed_code(tag_id), k)).all()
         decoded = book.decode(code.astype(np.uint8))
         assert (decoded.tag_id, decoded.rotation, decoded.hamming) == (tag_id, k, 0)
+    with pytest.raises(ConfigError, match="not in code list"):
+        Codebook([ids[0]]).read_codes([ids[0], ids[0] + 1], [0, 0])
 
 
 @given(st.sampled_from(list(code_list("rotation-safe")[::37])), st.integers(0, 3),

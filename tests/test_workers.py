@@ -90,6 +90,33 @@ def test_workers_of_a_fork_server_started_by_another_library_end_with_the_run(tm
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
     deadline = time.monotonic() + 5
-    while any(Path(f"/proc/{pid}").exists() for pid in pids) and time.monotonic() < deadline:
+    while any(map(_running, pids)) and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert not any(Path(f"/proc/{pid}").exists() for pid in pids), "orphaned workers"
+    assert not any(map(_running, pids)), "orphaned workers"
+
+
+def _running(pid: int) -> bool:
+    """Whether process ``pid`` runs (exists and is no zombie waiting to be reaped)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="no os.fork here")
+def test_a_process_forked_after_a_run_runs_pools_too(tmp_path):
+    # the fork server of the parent cannot serve a forked child, and the child has no
+    # starter thread: it must spawn its workers, not hang or fail
+    script = _script(tmp_path, """
+        start_workers()
+        pid = os.fork()
+        if pid == 0:
+            results = dict(run_in_pool(slow, [(0.1, sys.argv[1]), (0.2, sys.argv[1])], 2))
+            print(sorted(results.values()), flush=True)
+            os._exit(0)
+        os.waitpid(pid, 0)
+        """)
+    out = subprocess.run([sys.executable, str(script), str(tmp_path)], capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[0.1, 0.2]"

@@ -8,7 +8,8 @@ milliseconds instead of importing everything again. Elsewhere workers are spawne
 (macOS: forking after numpy and OpenCV are loaded is unsafe there; Windows cannot fork).
 As with spawning, each worker runs the main script's top-level code (Python's
 ``multiprocessing``), so scripts import heavy libraries under
-``if __name__ == "__main__":``.
+``if __name__ == "__main__":``. A process forked otherwise from one that started a fork
+server (``os.fork``, multiprocessing's "fork") spawns its workers.
 
 A worker must not outlive the process that started the pool: after a ``kill -9`` of a
 run, orphaned workers would go on writing into the output folder while the user re-runs.
@@ -36,7 +37,8 @@ from typing import Any
 
 _PR_SET_PDEATHSIG = 1
 _POLL_S = 0.2
-_FORK = sys.platform.startswith("linux")
+_LINUX = sys.platform.startswith("linux")
+_use_fork_server = _LINUX  # see _after_fork
 DETECTION_MODULES = ("gaptrack.workers", "gaptrack.tags.scan")
 """What a detection worker imports (no pandas: see :mod:`gaptrack.tags.scan`)."""
 TRIAL_MODULES = (*DETECTION_MODULES, "gaptrack.session.stages")
@@ -50,7 +52,23 @@ def _context() -> Any:
     """The multiprocessing context of gaptrack's pools: fork server on Linux, else spawn."""
     import multiprocessing as mp
 
-    return mp.get_context("forkserver" if _FORK else "spawn")
+    return mp.get_context("forkserver" if _use_fork_server else "spawn")
+
+
+def _after_fork() -> None:
+    """In a process forked from this one: no starter thread came along, and
+    multiprocessing's fork server of the parent is not this process's child, so it
+    cannot serve it; such a process spawns its workers. A worker of gaptrack's own fork
+    server starts a fork server of its own when it runs a pool (nested pools)."""
+    global _starter, _starter_lock, _use_fork_server
+    _starter, _starter_lock = None, threading.Lock()
+    guard = sys.modules.get("gaptrack._fork_server")
+    if guard is None or os.getppid() != guard.SERVER_PID:
+        _use_fork_server = False
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_after_fork)
 
 
 def start_workers(modules: Iterable[str] = DETECTION_MODULES) -> None:
@@ -65,7 +83,7 @@ def start_workers(modules: Iterable[str] = DETECTION_MODULES) -> None:
     workers are spawned.
     """
     global _starter
-    if not _FORK:
+    if not _use_fork_server:
         return
     preload = ["gaptrack._fork_server", *modules]
     with _starter_lock:
@@ -82,12 +100,12 @@ def _ensure_server(preload: list[str]) -> None:
 
 
 def _alive(pid: int) -> bool:
-    """Whether process ``pid`` exists and is ours (Linux)."""
+    """Whether process ``pid`` runs (Linux: exists, not a zombie waiting to be reaped)."""
     try:
-        os.kill(pid, 0)
-    except (ProcessLookupError, PermissionError):  # gone, or the pid was reused
+        with open(f"/proc/{pid}/stat") as stat:
+            return stat.read().rpartition(")")[2].split()[0] not in ("Z", "X")
+    except OSError:
         return False
-    return True
 
 
 def _watch(pool_pid: int) -> None:
@@ -102,14 +120,15 @@ def _setup_worker(queue: Any, pool_pid: int) -> None:
     OpenCV and one decoding thread."""
     global _queue
     _queue = queue
-    if _FORK:
+    if _LINUX:
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
     guard = sys.modules.get("gaptrack._fork_server")
     parent = os.getppid()
-    if parent == pool_pid or (guard is not None and parent == guard.SERVER_PID):
+    if parent == pool_pid or (guard is not None and parent == guard.SERVER_PID
+                              and guard.STARTER_PID == pool_pid):
         pass  # the parent, which dies with the pool's process, was alive at the request
-    elif guard is None and _FORK and _alive(pool_pid):
+    elif _LINUX and _alive(pool_pid):  # e.g. a fork server gaptrack did not start
         threading.Thread(target=_watch, args=(pool_pid,), daemon=True).start()
     else:  # the parent died before the request took effect
         os._exit(1)

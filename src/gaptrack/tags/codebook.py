@@ -307,7 +307,11 @@ class Codebook:
         """The 5x5 codes of IDs of this codebook as read in orientations ``rotations`` (the
         :attr:`Decoded.rotation` of a read: ``np.rot90(printed_code(id), rotation)``),
         shape (N, 5, 5); one table lookup, for decoding many reads at once."""
-        index = np.searchsorted(self.ids, np.asarray(tag_ids, dtype=np.int64))
+        tag_ids = np.asarray(tag_ids, dtype=np.int64)
+        index = np.minimum(np.searchsorted(self.ids, tag_ids), len(self.ids) - 1)
+        if not (self.ids[index] == tag_ids).all():
+            raise ConfigError(f"IDs not in code list {self.name!r}: "
+                              f"{', '.join(map(str, tag_ids[self.ids[index] != tag_ids][:10]))}")
         codes = self._rotated[index, np.asarray(rotations, dtype=np.int64)]
         return ((codes[:, None] >> np.arange(24, -1, -1)) & 1).astype(bool).reshape(-1, 5, 5)
 
