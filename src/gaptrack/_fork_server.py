@@ -9,18 +9,15 @@ kills the workers: each asks the same of the server, and checks that its parent 
 anywhere else would do the same to that process, so nothing else imports it.
 """
 
-import ctypes
 import os
-import signal
-import sys
 
-_PR_SET_PDEATHSIG = 1
+from gaptrack.workers import die_with_parent
+
 SERVER_PID = os.getpid()
 """This fork server's process id (the parent of its workers)."""
 STARTER_PID = os.getppid()
 """The process that started it (the one running the pools)."""
 
-if sys.platform.startswith("linux"):
-    ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
-    if os.getppid() != STARTER_PID:  # the starter died before the request took effect
-        os._exit(1)
+die_with_parent()
+if os.getppid() != STARTER_PID:  # the starter died before the request took effect
+    os._exit(1)

@@ -79,7 +79,7 @@ def tags_list(
     typer.echo("\n".join(map(str, code_list(list_name))))
 
 
-def _start_workers(jobs: int | None, kind: str) -> None:
+def _start_workers(jobs: int | None, trials: bool) -> None:
     """Start the workers' fork server now, so that its imports overlap the command's own;
     each worker also re-imports this module (the ``gaptrack`` script's), so it is preloaded."""
     import os
@@ -87,8 +87,7 @@ def _start_workers(jobs: int | None, kind: str) -> None:
     from gaptrack.workers import DETECTION_MODULES, TRIAL_MODULES, start_workers
 
     if (jobs or os.cpu_count() or 1) > 1:
-        start_workers(("gaptrack.cli", *(TRIAL_MODULES if kind == "trials" else
-                                         DETECTION_MODULES)))
+        start_workers(("gaptrack.cli", *(TRIAL_MODULES if trials else DETECTION_MODULES)))
 
 
 def _progress_bar(description: str):
@@ -157,7 +156,7 @@ def detect(
     """Detect BEEtags in every frame of images and videos."""
     import json
 
-    _start_workers(jobs, "detection")
+    _start_workers(jobs, trials=False)
     from gaptrack.io.atomic import check_writable
     from gaptrack.io.tables import DETECTIONS, write_table
     from gaptrack.tags.run import DetectOptions, detect_files, read_id_file
@@ -424,7 +423,7 @@ def reconstruct(
 ) -> None:
     """Detect tags and reconstruct tag and body poses (track frame): one trial, or a session."""
     if scheduler is None:
-        _start_workers(jobs, "detection" if videos else "trials")
+        _start_workers(jobs, trials=not videos)
     from gaptrack.calibration import read_calibration
     from gaptrack.config import load_config
     from gaptrack.io.atomic import check_writable

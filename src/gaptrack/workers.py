@@ -99,6 +99,12 @@ def _ensure_server(preload: list[str]) -> None:
     forkserver.ensure_running()
 
 
+def die_with_parent() -> None:
+    """Ask the kernel to SIGKILL this process when its parent (thread) ends (Linux only)."""
+    if _LINUX:
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+
+
 def _alive(pid: int) -> bool:
     """Whether process ``pid`` runs (Linux: exists, not a zombie waiting to be reaped)."""
     try:
@@ -120,9 +126,7 @@ def _setup_worker(queue: Any, pool_pid: int) -> None:
     OpenCV and one decoding thread."""
     global _queue
     _queue = queue
-    if _LINUX:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+    die_with_parent()
     guard = sys.modules.get("gaptrack._fork_server")
     parent = os.getppid()
     if parent == pool_pid or (guard is not None and parent == guard.SERVER_PID

@@ -92,8 +92,8 @@ _EDGE_T = np.linspace(0.12, 0.88, 16)  # sample positions along a side (fraction
 _PROFILE_U = np.linspace(-1.0, 1.0, 17)  # samples along each edge-normal profile
 _CONVERGED = 0.025  # corner step below which refinement stops, px (the next is ~4x less)
 _NEXT = np.array([1, 2, 3, 0])  # corner k+1 (side k joins corners k and k+1)
-_CORNERS = np.arange(4)
 _PREV = np.array([3, 0, 1, 2])  # corner k-1
+_CORNERS = np.arange(4)  # corner k
 
 
 @dataclass(frozen=True)
