@@ -12,6 +12,8 @@ Run from the repository root (renders first; about an hour on 2 cores)::
    alternately in the same run, its videos are only decoded, with the same number of
    worker processes: whole videos (FFmpeg's threads), and keyframe segments as detection
    cuts them (one thread each); the ratio is against the fastest. Medians of the repeats.
+   Two floor rows run the same reconstruction with workers that only decode and return
+   stored detections: the time the run takes apart from detection.
 2. **Scaling.** A ``--trials``-trial animal session (3 cameras, 1280x1024) reconstructed
    with ``jobs=1`` and ``jobs=2``, fresh output folders, alternately: by the ``gaptrack``
    command in a new process each time, and by the library in this process.
@@ -146,7 +148,11 @@ import sys, time
 from pathlib import Path
 from gaptrack.config import load_config
 from gaptrack.session import reconstruct_session
-config, out, calibration, jobs = sys.argv[1:]
+config, out, calibration, jobs, lookup = sys.argv[1:]
+if lookup:  # the floor row: workers only decode (benchmarks/_lookup_detection.py)
+    sys.path.insert(0, lookup)
+    import _lookup_detection
+    sys.modules["gaptrack.tags.run"].detect_segment = _lookup_detection.lookup_segment
 cfg = load_config(config)
 t0 = time.perf_counter()
 reconstruct_session(cfg, Path(out), calibration=Path(calibration), jobs=int(jobs))
@@ -154,23 +160,36 @@ print(time.perf_counter() - t0)
 """
 
 
-def _fresh_reconstruct(config: Path, out: Path, calibration: Path, jobs: int) -> float:
+def _fresh_reconstruct(config: Path, out: Path, calibration: Path, jobs: int,
+                       stored: Path | None = None) -> float:
     """Seconds of ``reconstruct_session`` in a new Python process, from the call on (so with
     its cold start: the fork server, the first probes, rerun's import), as a user's first
-    run; gaptrack's own import is not counted, nor is it in the decode rows."""
+    run; gaptrack's own import is not counted, nor is it in the decode rows. With
+    ``stored`` (detections written by :func:`_lookup_detection.store`), the workers only
+    decode and return those detections: the run's cost apart from detection."""
     shutil.rmtree(out, ignore_errors=True)
+    env = dict(os.environ, GAPTRACK_BENCH_DETECTIONS=str(stored or ""))
+    lookup = str(Path(__file__).resolve().parent) if stored else ""
     done = subprocess.run([sys.executable, "-c", _FRESH, str(config), str(out),
-                           str(calibration), str(jobs)], capture_output=True, text=True)
+                           str(calibration), str(jobs), lookup], capture_output=True,
+                          text=True, env=env)
     if done.returncode != 0:
         raise SystemExit(f"end-to-end run failed: {done.stderr.strip()[-300:]}")
     return float(done.stdout.split()[-1])
 
 
 def end_to_end(base: Path, frames: int, jobs: int, repeats: int = 3) -> str:
+    from _lookup_detection import lookup_segment, store
+
     session = _render("robot", [("robot", frames)], base / "e2e", jobs)
     config = session / "session.toml"
+    stored = base / "e2e-stored"  # the floor rows' detections
+    os.environ["GAPTRACK_BENCH_DETECTIONS"] = str(stored)  # before the fork server starts
     calib_s, _ = _reconstruct(config, base / "e2e-calib", None, jobs, recording=False)
     calibration = base / "e2e-calib" / "calibration.parquet"
+    store(base / "e2e-calib" / "robot" / "detections.parquet", stored)
+    run_module = sys.modules["gaptrack.tags.run"]
+    detect_segment = run_module.detect_segment
     videos = sorted((session / "trials" / "robot").glob("*.mp4"))
     segments = _segments(videos)
     runs: dict[str, list[float]] = {}
@@ -189,6 +208,14 @@ def end_to_end(base: Path, frames: int, jobs: int, repeats: int = 3) -> str:
         runs.setdefault("min24", []).append(
             _reconstruct(config, base / "e2e-out24", calibration, jobs,
                          min_side_px=FAST_MIN_SIDE_PX)[0])
+        runs.setdefault("floor_fresh", []).append(
+            _fresh_reconstruct(config, base / "e2e-floor", calibration, jobs, stored))
+        run_module.detect_segment = lookup_segment
+        try:
+            runs.setdefault("floor", []).append(
+                _reconstruct(config, base / "e2e-floor", calibration, jobs)[0])
+        finally:
+            run_module.detect_segment = detect_segment
     t = {k: float(np.median(v)) for k, v in runs.items()}
     ours, cv = min(t["ours"], t["ours1"], t["ours_seg"]), min(t["cv"], t["cv1"])
     rows = [(f"decode only, gaptrack's reader (luma), {jobs} workers", t["ours"]),
@@ -201,7 +228,10 @@ def end_to_end(base: Path, frames: int, jobs: int, repeats: int = 3) -> str:
             ("reconstruct, with recording, warm (again in this process)", t["full"]),
             ("reconstruct, --no-recording, warm", t["norec"]),
             (f"reconstruct, with recording, session.min_tag_side_px = {FAST_MIN_SIDE_PX:g}, "
-             "warm", t["min24"])]
+             "warm", t["min24"]),
+            ("floor: reconstruct, with recording, in a new process, workers only decode",
+             t["floor_fresh"]),
+            ("floor: reconstruct, with recording, warm, workers only decode", t["floor"])]
     sides = _tag_sides(base / "e2e-out" / "robot" / "detections.parquet")
     return "\n".join([
         f"Robot trial, 3 cameras x {frames} frames, 1920x1080, jobs={jobs}, "
@@ -213,7 +243,10 @@ def end_to_end(base: Path, frames: int, jobs: int, repeats: int = 3) -> str:
         *[f"| {name} | {sec:.2f} | {sec / ours:.2f}x | {sec / cv:.2f}x |" for name, sec in rows],
         "",
         "The bold row is the end-to-end figure: a first run in a new process. A warm run "
-        "reuses the fork server, the probes and rerun, imported by the run before.",
+        "reuses the fork server, the probes and rerun, imported by the run before. In the "
+        "floor rows the workers decode their segments and hand back the detections of an "
+        "earlier run (benchmarks/_lookup_detection.py), so poses, kinematics and the "
+        "recording do the same work: what the run costs apart from detection.",
         "",
         f"Tag sides in this trial: {sides.min():.0f} to {sides.max():.0f} px, so the "
         f"last row finds the same tags; the default searches down to 10 px.",
@@ -458,6 +491,7 @@ def main() -> None:
     parser.add_argument("--session-frames", type=int, default=100,
                         help="frames per trial of the scaling session")
     parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=3, help="end-to-end repeats")
     parser.add_argument("--out", type=Path, default=None, help="keep renders here")
     parser.add_argument("--sections", default="e2e,scaling,memory,faults",
                         help="comma-separated subset of e2e, scaling, memory, faults")
@@ -469,7 +503,7 @@ def main() -> None:
           f" Python {platform.python_version()})\n")
     if "e2e" in sections:
         print("### End to end vs decode\n")
-        print(end_to_end(base, args.frames, args.jobs))
+        print(end_to_end(base, args.frames, args.jobs, args.repeats))
     if sections & {"scaling", "faults"}:
         session = _render("animal", [(f"t{k:02d}", args.session_frames)
                                    for k in range(args.trials)], base / "scale", args.jobs)
