@@ -1,9 +1,9 @@
 """Session-at-scale benchmark (issue 8): end-to-end vs decode, --jobs scaling, memory,
 fault injection with a kill -9 and resume.
 
-Run from the repository root (renders first; about an hour on 2 cores)::
+Run from the repository root (renders first; 20 to 60 minutes on 2 cores)::
 
-    python benchmarks/bench_pipeline.py [--trials 20] [--frames 500] [--out DIR]
+    python benchmarks/bench_pipeline.py [--trials 20] [--frames 500] [--repeats 3] [--out DIR]
 
 1. **End to end vs decode.** A studio robot trial (3 cameras, 1920x1080, ``--frames``
    frames) is reconstructed by ``reconstruct_session`` (detection, poses, kinematics,
@@ -140,7 +140,11 @@ def _reconstruct(config: Path, out: Path, calibration: Path | None, jobs: int,
     t0 = time.perf_counter()
     reports = reconstruct_session(cfg, out, calibration=calibration, jobs=jobs,
                                   recording=recording)
-    return time.perf_counter() - t0, reports
+    elapsed = time.perf_counter() - t0
+    bad = [r for r in reports if r.status == "error"]
+    if bad:  # a failed run would be timed as a fast one
+        raise SystemExit(f"run in {out} failed: {bad[0].trial}: {bad[0].reason}")
+    return elapsed, reports
 
 
 _FRESH = """
@@ -150,29 +154,34 @@ from gaptrack.config import load_config
 from gaptrack.session import reconstruct_session
 config, out, calibration, jobs, lookup = sys.argv[1:]
 if lookup:  # the floor row: workers only decode (benchmarks/_lookup_detection.py)
+    import gaptrack.tags.run
     sys.path.insert(0, lookup)
     import _lookup_detection
     sys.modules["gaptrack.tags.run"].detect_segment = _lookup_detection.lookup_segment
 cfg = load_config(config)
 t0 = time.perf_counter()
-reconstruct_session(cfg, Path(out), calibration=Path(calibration), jobs=int(jobs))
-print(time.perf_counter() - t0)
+reports = reconstruct_session(cfg, Path(out), calibration=Path(calibration), jobs=int(jobs))
+elapsed = time.perf_counter() - t0
+bad = [r for r in reports if r.status == "error"]
+if bad:
+    sys.exit(f"{bad[0].trial}: {bad[0].reason}")
+print(elapsed)
 """
 
 
 def _fresh_reconstruct(config: Path, out: Path, calibration: Path, jobs: int,
-                       stored: Path | None = None) -> float:
+                       floor: bool = False) -> float:
     """Seconds of ``reconstruct_session`` in a new Python process, from the call on (so with
     its cold start: the fork server, the first probes, rerun's import), as a user's first
     run; gaptrack's own import is not counted, nor is it in the decode rows. With
-    ``stored`` (detections written by :func:`_lookup_detection.store`), the workers only
-    decode and return those detections: the run's cost apart from detection."""
+    ``floor``, the workers only decode and return the detections stored in
+    ``$GAPTRACK_BENCH_DETECTIONS`` (:mod:`_lookup_detection`): the run's cost apart from
+    detection."""
     shutil.rmtree(out, ignore_errors=True)
-    env = dict(os.environ, GAPTRACK_BENCH_DETECTIONS=str(stored or ""))
-    lookup = str(Path(__file__).resolve().parent) if stored else ""
+    lookup = str(Path(__file__).resolve().parent) if floor else ""
     done = subprocess.run([sys.executable, "-c", _FRESH, str(config), str(out),
                            str(calibration), str(jobs), lookup], capture_output=True,
-                          text=True, env=env)
+                          text=True)
     if done.returncode != 0:
         raise SystemExit(f"end-to-end run failed: {done.stderr.strip()[-300:]}")
     return float(done.stdout.split()[-1])
@@ -181,13 +190,14 @@ def _fresh_reconstruct(config: Path, out: Path, calibration: Path, jobs: int,
 def end_to_end(base: Path, frames: int, jobs: int, repeats: int = 3) -> str:
     from _lookup_detection import lookup_segment, store
 
+    from gaptrack.config import load_config
+
     session = _render("robot", [("robot", frames)], base / "e2e", jobs)
     config = session / "session.toml"
-    stored = base / "e2e-stored"  # the floor rows' detections
-    os.environ["GAPTRACK_BENCH_DETECTIONS"] = str(stored)  # before the fork server starts
     calib_s, _ = _reconstruct(config, base / "e2e-calib", None, jobs, recording=False)
     calibration = base / "e2e-calib" / "calibration.parquet"
-    store(base / "e2e-calib" / "robot" / "detections.parquet", stored)
+    store(base / "e2e-calib" / "robot" / "detections.parquet", load_config(config).cameras,
+          Path(os.environ["GAPTRACK_BENCH_DETECTIONS"]))
     run_module = sys.modules["gaptrack.tags.run"]
     detect_segment = run_module.detect_segment
     videos = sorted((session / "trials" / "robot").glob("*.mp4"))
@@ -209,7 +219,7 @@ def end_to_end(base: Path, frames: int, jobs: int, repeats: int = 3) -> str:
             _reconstruct(config, base / "e2e-out24", calibration, jobs,
                          min_side_px=FAST_MIN_SIDE_PX)[0])
         runs.setdefault("floor_fresh", []).append(
-            _fresh_reconstruct(config, base / "e2e-floor", calibration, jobs, stored))
+            _fresh_reconstruct(config, base / "e2e-floor", calibration, jobs, floor=True))
         run_module.detect_segment = lookup_segment
         try:
             runs.setdefault("floor", []).append(
@@ -320,11 +330,8 @@ def scaling(session: Path, base: Path, repeats: int = 5) -> str:
         for jobs in (1, 2):
             cli[jobs].append(_cli_reconstruct(config, base / f"scale-cli-{jobs}", calibration,
                                               jobs))
-            t, reports = _reconstruct(config, base / f"scale-{jobs}", calibration, jobs)
-            bad = [r for r in reports if r.status == "error"]
-            if bad:
-                raise SystemExit(f"scaling run failed: {bad[0].trial}: {bad[0].reason}")
-            lib[jobs].append(t)
+            lib[jobs].append(_reconstruct(config, base / f"scale-{jobs}", calibration,
+                                          jobs)[0])
 
     def row(name: str, times: dict[int, list[float]]) -> str:
         t1, t2 = (float(np.median(times[j])) for j in (1, 2))
@@ -499,6 +506,9 @@ def main() -> None:
     sections = set(args.sections.split(","))
     base = args.out or Path(tempfile.mkdtemp(prefix="gaptrack-bench-"))
     base.mkdir(parents=True, exist_ok=True)
+    # the floor rows' detections; set before anything starts gaptrack's fork server,
+    # which keeps the environment of its start
+    os.environ["GAPTRACK_BENCH_DETECTIONS"] = str(base / "e2e-stored")
     print(f"## Sessions at scale ({date.today()}, {platform.machine()}, {os.cpu_count()} cores,"
           f" Python {platform.python_version()})\n")
     if "e2e" in sections:
