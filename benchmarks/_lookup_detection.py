@@ -10,8 +10,10 @@ is what the run costs apart from detection.
 
 from __future__ import annotations
 
+import importlib
 import os
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -58,3 +60,14 @@ def store(detections: Path, cameras: Iterable[str], folder: Path) -> None:
                  tag_id=rows.tag_id.to_numpy(np.int64), corners=corners,
                  hamming=rows.hamming.to_numpy(np.int64),
                  quality=rows.quality.to_numpy(np.float64))
+
+
+@contextmanager
+def stand_in() -> Iterator[None]:
+    """Within the block, runs of this process detect with :func:`lookup_segment`."""
+    module = importlib.import_module("gaptrack.tags.run")
+    real, module.detect_segment = module.detect_segment, lookup_segment
+    try:
+        yield
+    finally:
+        module.detect_segment = real

@@ -148,24 +148,14 @@ def _reconstruct(config: Path, out: Path, calibration: Path | None, jobs: int,
 
 
 _FRESH = """
-import sys, time
+import contextlib, sys
+sys.path.insert(0, sys.argv[1])  # before the fork server starts: its workers import from it
 from pathlib import Path
-from gaptrack.config import load_config
-from gaptrack.session import reconstruct_session
-config, out, calibration, jobs, lookup = sys.argv[1:]
-if lookup:  # the floor row: workers only decode (benchmarks/_lookup_detection.py)
-    import gaptrack.tags.run
-    sys.path.insert(0, lookup)
-    import _lookup_detection
-    sys.modules["gaptrack.tags.run"].detect_segment = _lookup_detection.lookup_segment
-cfg = load_config(config)
-t0 = time.perf_counter()
-reports = reconstruct_session(cfg, Path(out), calibration=Path(calibration), jobs=int(jobs))
-elapsed = time.perf_counter() - t0
-bad = [r for r in reports if r.status == "error"]
-if bad:
-    sys.exit(f"{bad[0].trial}: {bad[0].reason}")
-print(elapsed)
+from _lookup_detection import stand_in
+from bench_pipeline import _reconstruct
+bench, config, out, calibration, jobs, floor = sys.argv[1:]
+with stand_in() if floor else contextlib.nullcontext():
+    print(_reconstruct(Path(config), Path(out), Path(calibration), int(jobs))[0])
 """
 
 
@@ -177,18 +167,16 @@ def _fresh_reconstruct(config: Path, out: Path, calibration: Path, jobs: int,
     ``floor``, the workers only decode and return the detections stored in
     ``$GAPTRACK_BENCH_DETECTIONS`` (:mod:`_lookup_detection`): the run's cost apart from
     detection."""
-    shutil.rmtree(out, ignore_errors=True)
-    lookup = str(Path(__file__).resolve().parent) if floor else ""
-    done = subprocess.run([sys.executable, "-c", _FRESH, str(config), str(out),
-                           str(calibration), str(jobs), lookup], capture_output=True,
-                          text=True)
+    done = subprocess.run([sys.executable, "-c", _FRESH, str(Path(__file__).resolve().parent),
+                           str(config), str(out), str(calibration), str(jobs),
+                           "floor" if floor else ""], capture_output=True, text=True)
     if done.returncode != 0:
         raise SystemExit(f"end-to-end run failed: {done.stderr.strip()[-300:]}")
     return float(done.stdout.split()[-1])
 
 
 def end_to_end(base: Path, frames: int, jobs: int, repeats: int = 3) -> str:
-    from _lookup_detection import lookup_segment, store
+    from _lookup_detection import stand_in, store
 
     from gaptrack.config import load_config
 
@@ -198,8 +186,6 @@ def end_to_end(base: Path, frames: int, jobs: int, repeats: int = 3) -> str:
     calibration = base / "e2e-calib" / "calibration.parquet"
     store(base / "e2e-calib" / "robot" / "detections.parquet", load_config(config).cameras,
           Path(os.environ["GAPTRACK_BENCH_DETECTIONS"]))
-    run_module = sys.modules["gaptrack.tags.run"]
-    detect_segment = run_module.detect_segment
     videos = sorted((session / "trials" / "robot").glob("*.mp4"))
     segments = _segments(videos)
     runs: dict[str, list[float]] = {}
@@ -220,12 +206,9 @@ def end_to_end(base: Path, frames: int, jobs: int, repeats: int = 3) -> str:
                          min_side_px=FAST_MIN_SIDE_PX)[0])
         runs.setdefault("floor_fresh", []).append(
             _fresh_reconstruct(config, base / "e2e-floor", calibration, jobs, floor=True))
-        run_module.detect_segment = lookup_segment
-        try:
+        with stand_in():
             runs.setdefault("floor", []).append(
                 _reconstruct(config, base / "e2e-floor", calibration, jobs)[0])
-        finally:
-            run_module.detect_segment = detect_segment
     t = {k: float(np.median(v)) for k, v in runs.items()}
     ours, cv = min(t["ours"], t["ours1"], t["ours_seg"]), min(t["cv"], t["cv1"])
     rows = [(f"decode only, gaptrack's reader (luma), {jobs} workers", t["ours"]),
