@@ -2,18 +2,30 @@
 
 Definitions (track frame, SI inside, degrees only in column names):
 
+* Attitude: every rotation has two Euler triples, the principal ``(yaw, pitch, roll)``
+  with pitch in [-90, 90] deg (what ``matrix_to_euler`` writes into the body table) and
+  ``(yaw + 180, 180 - pitch, roll + 180)``. The first tracked frame keeps the principal
+  triple; each later tracked frame takes the triple whose summed squared wrapped
+  difference of the three angles to the previous tracked frame's chosen triple is smaller
+  (the same branch on a tie), then each angle is unwrapped by 360 deg over the tracked
+  frames. Pitch is so continuous through +-90 deg (a body pitching past vertical reaches e.g.
+  -120 deg) and yaw and roll do not jump by 180 deg there. A frame with any angle missing
+  is untracked (all three NaN); the next tracked frame continues from the last tracked one.
 * Velocities are central differences of the per-frame CoM position (``np.gradient``:
   ``(x[k+1] - x[k-1]) / 2 dt``, one-sided at the ends and next to missing frames), pitch
-  rate likewise from the unwrapped pitch. Speed ``v`` is the horizontal CoM speed
+  rate likewise from the continuous pitch. Speed ``v`` is the horizontal CoM speed
   ``hypot(vx, vy)``; the heading is ``atan2(vy, vx)``.
 * "All metrics averaged over 4 frames": every series in ``kinematics.parquet`` is a
   4-frame moving mean of the raw per-frame values over frames ``k-2 .. k+1``, i.e. centred
   half a frame before frame ``k``; a window with a missing frame is NaN (gaps are never
-  bridged by interpolation).
+  bridged by interpolation). Yaw, roll and heading are averaged as angles (the angle of
+  the mean of ``exp(i angle)``) and reported in (-180, 180] deg; pitch is the arithmetic
+  mean of the continuous pitch and is reported continuous (it may leave [-90, 90]).
 * Gap encounter: the first frame ``k_e`` whose head position ``x`` has reached the near
   edge (``head_x >= 0``). Initial values average the raw values of the 4 frames immediately
-  before it (``k_e-4 .. k_e-1``): pitch, yaw and roll are their means there, and the CoM
-  velocity is the mean velocity over those frames, ``(com[k_e-1] - com[k_e-4]) / 3 dt``
+  before it (``k_e-4 .. k_e-1``): pitch is the mean of the continuous pitch there, yaw the
+  angle mean and roll the mean of the continuous roll wrapped to (-180, 180] deg, and the
+  CoM velocity is the mean velocity over those frames, ``(com[k_e-1] - com[k_e-4]) / 3 dt``
   (so that no frame after the encounter enters it). The pitch rate ``omega0`` is the mean
   of the per-frame pitch rate from the head reaching the near edge until the CoM passes it
   (``k_e .. k_c - 1`` with ``k_c`` the first frame with ``com_x >= 0``).
@@ -28,7 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from gaptrack.io.tables import KINEMATICS
 from gaptrack.template.model import G
@@ -52,6 +64,47 @@ def _gradient(values: NDArray, dt: float) -> NDArray:
     return out
 
 
+def _wrap(angles: ArrayLike) -> NDArray:
+    """Angles (radians) wrapped to (-pi, pi]; values already there are returned exactly."""
+    angles = np.asarray(angles, dtype=float)
+    out = angles - 2 * np.pi * np.round(angles / (2 * np.pi))
+    return np.where(out <= -np.pi, out + 2 * np.pi, out)
+
+
+def continuous_attitude(yaw: NDArray, pitch: NDArray, roll: NDArray
+                        ) -> tuple[NDArray, NDArray, NDArray]:
+    """Euler angles (radians) continuous over the tracked frames (module docstring).
+
+    Parameters
+    ----------
+    yaw, pitch, roll : ndarray, shape (n,)
+        Per-frame angles, any branch; a frame with a NaN angle is untracked.
+
+    Returns
+    -------
+    yaw, pitch, roll : ndarray, shape (n,)
+        Per tracked frame the triple, out of ``(yaw, pitch, roll)`` and
+        ``(yaw + pi, pi - pitch, roll + pi)``, continuous with the previous tracked frame,
+        unwrapped by 2 pi; NaN on untracked frames. The first tracked frame keeps its
+        triple, so a triple already continuous comes back unchanged, bit for bit.
+    """
+    angles = np.array([yaw, pitch, roll], dtype=float)
+    tracked = np.isfinite(angles).all(axis=0)
+    a, b, g = angles[:, tracked]
+    # Switching branch between two frames costs the same from either branch of the
+    # previous frame, so whether to switch depends only on the two given triples.
+    same = _wrap(np.diff(a)) ** 2 + _wrap(np.diff(b)) ** 2 + _wrap(np.diff(g)) ** 2
+    switch = (_wrap(np.diff(a) + np.pi) ** 2 + _wrap(np.pi - b[1:] - b[:-1]) ** 2
+              + _wrap(np.diff(g) + np.pi) ** 2)
+    other = np.zeros(len(a), dtype=bool)
+    other[1:] = np.cumsum(switch < same) % 2 == 1
+    chosen = (a + np.pi * other, np.where(other, np.pi - b, b), g + np.pi * other)
+    out = np.full_like(angles, np.nan)
+    for row, values in zip(out, chosen, strict=True):
+        row[tracked] = np.unwrap(values)
+    return out[0], out[1], out[2]
+
+
 def _moving_mean(values: NDArray, window: int = WINDOW) -> NDArray:
     """Mean over frames ``k - window/2 .. k + window/2 - 1``; NaN if any is missing."""
     values = np.asarray(values, dtype=float)
@@ -63,37 +116,44 @@ def _moving_mean(values: NDArray, window: int = WINDOW) -> NDArray:
     return out
 
 
+def _angle_moving_mean(angles: NDArray, window: int = WINDOW) -> NDArray:
+    """:func:`_moving_mean` of angles (radians): the angle of the mean of ``exp(i angle)``,
+    in (-pi, pi]."""
+    return _wrap(np.arctan2(_moving_mean(np.sin(angles), window),
+                            _moving_mean(np.cos(angles), window)))
+
+
 def raw_series(body: pd.DataFrame, fps: float) -> dict[str, NDArray]:
-    """Unsmoothed per-frame quantities from a ``body`` table (one row per frame)."""
+    """Unsmoothed per-frame quantities from a ``body`` table (one row per frame).
+
+    Yaw, pitch and roll (radians) are the continuous attitude of
+    :func:`continuous_attitude`; the heading is in (-pi, pi].
+    """
     dt = 1.0 / fps
     com = body[["com_x_m", "com_y_m", "com_z_m"]].to_numpy(dtype=float)
     vx, vy, vz = (_gradient(com[:, k], dt) for k in range(3))
-    pitch = np.radians(body["pitch_deg"].to_numpy(dtype=float))
-    yaw = np.radians(body["yaw_deg"].to_numpy(dtype=float))
-    roll = np.radians(body["roll_deg"].to_numpy(dtype=float))
-    finite = np.isfinite(pitch)
-    unwrapped = pitch.copy()
-    unwrapped[finite] = np.unwrap(pitch[finite])
+    yaw, pitch, roll = continuous_attitude(
+        *np.radians(body[["yaw_deg", "pitch_deg", "roll_deg"]].to_numpy(dtype=float).T))
     return {"vx": vx, "vy": vy, "vz": vz, "speed": np.hypot(vx, vy),
-            "heading": np.arctan2(vy, vx), "pitch": pitch, "omega": _gradient(unwrapped, dt),
+            "heading": np.arctan2(vy, vx), "pitch": pitch, "omega": _gradient(pitch, dt),
             "yaw": yaw, "roll": roll, "com_x": com[:, 0], "com_z": com[:, 2],
             "head_x": body["head_x_m"].to_numpy(dtype=float),
             "head_z": body["head_z_m"].to_numpy(dtype=float)}
 
 
 def kinematics(body: pd.DataFrame, fps: float) -> pd.DataFrame:
-    """The ``kinematics`` table: 4-frame averaged series per frame."""
+    """The ``kinematics`` table: 4-frame averaged series per frame (module docstring)."""
     raw = raw_series(body, fps)
-    cols = {
+    angles = {"yaw_deg": "yaw", "roll_deg": "roll", "heading_deg": "heading"}
+    cols = {name: np.degrees(_angle_moving_mean(raw[key])) for name, key in angles.items()}
+    cols |= {
         "frame": body["frame"].to_numpy(), "time_s": body["time_s"].to_numpy(),
-        "speed_m_s": raw["speed"], "vertical_speed_m_s": raw["vz"],
-        "pitch_deg": np.degrees(raw["pitch"]), "pitch_rate_deg_s": np.degrees(raw["omega"]),
-        "yaw_deg": np.degrees(raw["yaw"]), "roll_deg": np.degrees(raw["roll"]),
-        "heading_deg": np.degrees(raw["heading"]), "com_x_m": raw["com_x"],
-        "com_z_m": raw["com_z"], "head_x_m": raw["head_x"], "head_z_m": raw["head_z"],
+        "speed_m_s": _moving_mean(raw["speed"]), "vertical_speed_m_s": _moving_mean(raw["vz"]),
+        "pitch_deg": _moving_mean(np.degrees(raw["pitch"])),
+        "pitch_rate_deg_s": _moving_mean(np.degrees(raw["omega"])),
     }
-    for name in list(cols)[2:]:
-        cols[name] = _moving_mean(np.asarray(cols[name], dtype=float))
+    for name in ("com_x", "com_z", "head_x", "head_z"):
+        cols[f"{name}_m"] = _moving_mean(raw[name])
     return pd.DataFrame(cols)[KINEMATICS.names]
 
 
@@ -151,7 +211,8 @@ def initial_conditions(body: pd.DataFrame, fps: float, hip_height_m: float
                   if x_next != x_prev else t_next)
     return InitialConditions(
         k_e, t_enc, speed, float(v0), mean("pitch"),
-        float(omega.mean()) if omega.size else float("nan"), alpha0, theta0, mean("roll"),
+        float(omega.mean()) if omega.size else float("nan"), alpha0, theta0,
+        float(_wrap(mean("roll"))),
         float(v0 / np.sqrt(G * hip_height_m)),
         float(np.angle(np.exp(1j * (heading - alpha0)))),
         float(vz / vx), int(omega.size))
