@@ -5,6 +5,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from pathlib import Path
 
@@ -30,6 +31,34 @@ def test_pool_returns_results_errors_and_messages():
     assert isinstance(results[2], ValueError) and "negative: -3" in str(results[2])
     assert sorted(m[1] for m in messages) == [-3, 1, 2, 4]
     assert all(r[1] != os.getpid() for r in results.values() if isinstance(r, tuple))
+
+
+def _chatty(x: int, n: int) -> int:
+    for k in range(n):
+        report((x, k, "x" * 200))  # the queue's feeder thread lags behind the result
+    return x
+
+
+def test_every_message_of_a_call_arrives_before_its_result():
+    # a call's last messages may still be in its worker's feeder thread when its result
+    # comes back; they must not be lost (nor arrive after the result is yielded)
+    received: dict[int, int] = {}
+
+    def count(message):
+        received[message[0]] = received.get(message[0], 0) + 1
+
+    n = 50
+    checked = []
+
+    def run():  # in a thread: before the fix the pool could hang at its shutdown
+        for k, result in run_in_pool(_chatty, [(x, n) for x in range(6)], 2, count):
+            checked.append(result == k and received.get(k) == n)
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    thread.join(timeout=120)
+    assert not thread.is_alive(), "the pool hung"
+    assert checked == [True] * 6
 
 
 def _script(tmp_path: Path, body: str) -> Path:

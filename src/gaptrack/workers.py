@@ -33,10 +33,14 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, ThreadPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from queue import Empty
 from typing import Any
 
 _PR_SET_PDEATHSIG = 1
 _POLL_S = 0.2
+_DRAIN_TIMEOUT_S = 30.0  # how long a finished call's last messages may take to arrive
+_CALL_DONE = "gaptrack.workers:call-done"  # the end mark of a call's messages
 _LINUX = sys.platform.startswith("linux")
 _use_fork_server = _LINUX  # see _after_fork
 DETECTION_MODULES = ("gaptrack.workers", "gaptrack.tags.scan")
@@ -150,6 +154,14 @@ def report(message: Any) -> None:
         _queue.put(message)
 
 
+def _call_reporting(fn: Callable[..., Any], index: int, *args: Any) -> Any:
+    """Run ``fn(*args)`` in a worker, then mark the end of call ``index``'s messages."""
+    try:
+        return fn(*args)
+    finally:
+        _queue.put((_CALL_DONE, index))
+
+
 def run_in_pool(fn: Callable[..., Any], calls: Sequence[tuple], workers: int,
                 on_message: Callable[[Any], None] | None = None
                 ) -> Iterator[tuple[int, Any]]:
@@ -157,21 +169,42 @@ def run_in_pool(fn: Callable[..., Any], calls: Sequence[tuple], workers: int,
 
     Yields ``(index into calls, result)`` as calls complete; a call that raised (or whose
     worker died) yields its exception as the result. Messages the calls :func:`report`
-    are passed to ``on_message`` in this process while the pool runs.
+    are passed to ``on_message`` in this process while the pool runs, and every message
+    of a call is passed before its result is yielded: a call's last message may still be
+    in its worker's queue feeder when the result arrives, so the pool waits for the end
+    mark each call puts after its messages (not for ``queue.empty()``, which can be true
+    while messages are on their way).
     """
     start_workers()
     ctx = _context()
     queue = ctx.Queue()
+    ended: set[int] = set()
+
+    def dispatch(message: Any) -> None:
+        if isinstance(message, tuple) and len(message) == 2 and message[0] == _CALL_DONE:
+            ended.add(message[1])
+        elif on_message is not None:
+            on_message(message)
+
+    def drain_until(index: int) -> None:
+        deadline = time.monotonic() + _DRAIN_TIMEOUT_S
+        while index not in ended:
+            try:
+                dispatch(queue.get(timeout=max(deadline - time.monotonic(), 0.0)))
+            except Empty:
+                return  # the worker died before its end mark was flushed
+
     with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_setup_worker,
                              initargs=(queue, os.getpid())) as pool:
-        futures = {pool.submit(fn, *args): k for k, args in enumerate(calls)}
+        futures = {pool.submit(_call_reporting, fn, k, *args): k
+                   for k, args in enumerate(calls)}
         pending = set(futures)
         while pending:
             finished, pending = wait(pending, timeout=_POLL_S, return_when=FIRST_COMPLETED)
             while not queue.empty():
-                message = queue.get()
-                if on_message is not None:
-                    on_message(message)
+                dispatch(queue.get())
             for fut in finished:
                 err = fut.exception()
+                if not isinstance(err, BrokenProcessPool):
+                    drain_until(futures[fut])
                 yield futures[fut], fut.result() if err is None else err
