@@ -22,6 +22,13 @@ Uncertainty is the Gauss-Newton covariance ``sigma^2 (J^T J)^-1`` at the optimum
 ``sigma`` the larger of the fitted residual scale and the expected corner noise
 ``corner_sigma_px`` (with few residuals the fitted scale alone is unreliable). It is
 reported as standard deviations of position (m) and of yaw, pitch and roll (rad).
+
+A square seen by one camera has two poses that reproject it almost equally well when it
+is nearly face-on: mirror images of each other about the line of sight (IPPE's two
+solutions). Both are refined; the better is the pose, and where the other fits about as
+well and is a different pose it is returned too (``PoseBatch.mirror``), for the caller
+to choose with more context (:class:`gaptrack.reconstruct.run.PoseSolver` uses the
+neighbouring frames) rather than a coin flip of the noise.
 """
 
 from __future__ import annotations
@@ -54,6 +61,20 @@ _TINY = 1e-12
 points) still gets a finite step; also the floor of the damping."""
 _SINGULAR = 1e-12
 """Eigenvalue ratio below which a normal matrix counts as singular (see ``_inverse``)."""
+_MIRROR_NOISE_PX = 0.3
+"""Smallest corner noise assumed when telling a single-camera pose from its mirror image:
+the corner noise of real footage is not known in advance, and taking it too small would
+let the noise decide between the two."""
+_MIRROR_CHI2 = 16.0
+"""The mirror image fits about as well as the pose when its cost (sum of squared
+residuals) is higher by less than this many squared noise scales (4 standard deviations of
+the noise: the data do not tell the two apart)."""
+_SAME_POSE = 0.1
+"""Two poses closer than this many standard deviations (Mahalanobis distance, 6-DoF
+covariance of the first) are the same: IPPE's second solution refined onto the first, or
+a mirror image that is the pose itself (a square exactly face-on). Not more: near
+face-on the Gauss-Newton covariance understates how loosely the tilt is held, so a
+mirror image a standard deviation away can still be the right pose."""
 
 
 @dataclass(frozen=True)
@@ -75,6 +96,10 @@ class TagPose:
         Standard deviation of yaw, pitch, roll.
     single_camera : bool
         True when the pose rests on one camera (PnP), which is far less certain in depth.
+    mirror : TagPose or None
+        A single-camera pose's mirror image when it reprojects the points about as well
+        (the points cannot tell the two apart; the pose is then only the better of two
+        that fit equally, and which is right needs other information); None otherwise.
     """
 
     R: NDArray[np.float64]
@@ -84,6 +109,7 @@ class TagPose:
     sd_position_m: NDArray[np.float64]
     sd_angles_rad: NDArray[np.float64]
     single_camera: bool
+    mirror: TagPose | None = None
 
     @property
     def euler(self) -> tuple[float, float, float]:
@@ -106,6 +132,9 @@ class PoseBatch:
     sd_position_m, sd_angles_rad : ndarray, shape (N, 3)
     problems : tuple of str, length N
         Why a frame has no pose (``""`` where it has one).
+    mirror : PoseBatch or None
+        The poses' mirror images (see :class:`TagPose`) where they fit about as well
+        (``ambiguous``); no pose elsewhere. None in a mirror batch itself.
     """
 
     R: NDArray[np.float64]
@@ -115,14 +144,23 @@ class PoseBatch:
     sd_position_m: NDArray[np.float64]
     sd_angles_rad: NDArray[np.float64]
     problems: tuple[str, ...]
+    mirror: PoseBatch | None = None
+
+    @property
+    def ambiguous(self) -> NDArray[np.bool_]:
+        """Frames (N,) whose pose has a mirror image that fits about as well."""
+        if self.mirror is None:
+            return np.zeros(len(self.problems), dtype=bool)
+        return np.array([not problem for problem in self.mirror.problems], dtype=bool)
 
     def pose(self, i: int) -> TagPose | None:
         """Frame ``i``'s pose, or None where it has none."""
         if self.problems[i]:
             return None
         n_cameras = int(self.n_cameras[i])
+        mirror = None if self.mirror is None else self.mirror.pose(i)
         return TagPose(self.R[i], self.p[i], n_cameras, float(self.reproj_rms_px[i]),
-                       self.sd_position_m[i], self.sd_angles_rad[i], n_cameras == 1)
+                       self.sd_position_m[i], self.sd_angles_rad[i], n_cameras == 1, mirror)
 
 
 @dataclass(frozen=True)
@@ -167,16 +205,17 @@ def _kabsch(model: NDArray, points: NDArray, weights: NDArray | None = None
 
 
 def _pnp_square(camera: Camera, model: NDArray, uv: NDArray) -> tuple[NDArray, NDArray]:
-    """Pose of a square (its 4 model corners, any placement) from one camera (IPPE)."""
+    """Poses (K, 3, 3), (K, 3) of a square (its 4 model corners, any placement) from one
+    camera: IPPE's solutions, K = 1 or 2, the better-reprojecting first."""
     centre = model.mean(0)
     frame, _ = _kabsch(TAG_CORNERS, (model - centre) / np.linalg.norm(model[1] - model[0]))
     local = (model - centre) @ frame  # the square in its own frame, z = 0
-    ok, rvec, tvec = cv2.solvePnP(local, uv, camera.K, camera.dist,
-                                  flags=cv2.SOLVEPNP_IPPE_SQUARE)
-    if not ok:
+    found, rvecs, tvecs, _ = cv2.solvePnPGeneric(local, uv, camera.K, camera.dist,
+                                                 flags=cv2.SOLVEPNP_IPPE_SQUARE)
+    if not found:
         raise GeometryError("PnP failed for a single-camera pose")
-    R_sq = camera.R.T @ cv2.Rodrigues(rvec)[0]
-    p_sq = camera.R.T @ (tvec.ravel() - camera.t)
+    R_sq = camera.R.T @ np.stack([cv2.Rodrigues(r)[0] for r in rvecs])
+    p_sq = (np.stack([t.ravel() for t in tvecs]) - camera.t) @ camera.R
     R = R_sq @ frame.T
     return R, p_sq - R @ centre
 
@@ -209,6 +248,13 @@ def fit_poses(cameras: Sequence[Camera], model: ArrayLike, uv: ArrayLike, *,
     PoseBatch
         A frame gets no pose (and a reason) if no camera sees it, it has too few points
         for a first pose, PnP fails, or a seen point is behind a camera at the first pose.
+        A frame started from PnP is refined from both of IPPE's solutions; the better is
+        its pose, and the other is its ``mirror`` where it fits about as well (cost
+        higher by less than ``_MIRROR_CHI2`` squared noise scales, the noise taken as at
+        least ``_MIRROR_NOISE_PX``) and is not the same pose (``_SAME_POSE``). Where
+        IPPE's other solution refines onto the pose (one valley of the cost, which may
+        lie on the wrong side), the mirror image is the pose reflected about the line of
+        sight to the square, unrefined.
     """
     model = np.asarray(model, dtype=float)
     uv = np.asarray(uv, dtype=float)
@@ -231,32 +277,143 @@ def fit_poses(cameras: Sequence[Camera], model: ArrayLike, uv: ArrayLike, *,
             raise GeometryError(f"initial poses must be (R, p) of shapes ({n}, 3, 3) and "
                                 f"({n}, 3); got {R0.shape} and {p0.shape}")
         R[:], p[:] = R0, p0
+    R2, p2 = np.full_like(R, np.nan), np.full_like(p, np.nan)  # IPPE's second solution
+    view = np.full((n, 2), -1)  # camera and square of a PnP start
     visible = seen.any(axis=(0, 2))
     problems = ["" if v else "a pose needs points seen by at least one camera"
                 for v in visible]
     started = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(p).all(axis=1)
-    _first_poses(cameras, model, uv, seen, squares, visible & ~started, R, p, problems)
+    _first_poses(cameras, model, uv, seen, squares, visible & ~started, R, p, R2, p2, view,
+                 problems)
     ok = np.flatnonzero([not problem for problem in problems])
     stats = np.full((n, 7), np.nan)  # rms, sd of x, y, z, sd of yaw, pitch, roll
+    mirror_stats = np.full((n, 7), np.nan)
+    mirror = np.zeros(n, dtype=bool)
     if ok.size:
-        R[ok], p[ok], res, jac = _refine(cameras, model, uv[:, ok], seen[:, ok], R[ok], p[ok])
-        cost = np.sum(res.reshape(ok.size, -1) ** 2, axis=1)
-        behind = ~np.isfinite(cost)
+        # every frame from its first pose, and the PnP frames from IPPE's other solution too
+        two = ok[np.isfinite(R2[ok, 0, 0])]
+        starts = np.concatenate([ok, two])
+        R_fit, p_fit, res, jac = _refine(cameras, model, uv[:, starts], seen[:, starts],
+                                         np.concatenate([R[ok], R2[two]]),
+                                         np.concatenate([p[ok], p2[two]]))
+        cost = _cost(res)
+        best, other = np.arange(ok.size), ok.size + np.arange(two.size)
+        at = np.searchsorted(ok, two)
+        swap = cost[other] < cost[at]
+        best[at[swap]], other[swap] = other[swap], at[swap]
+        R[ok], p[ok] = R_fit[best], p_fit[best]
+        behind = ~np.isfinite(cost[best])
         for i in ok[behind]:
             problems[i] = "a seen point is behind a camera at the first pose"
-        fine = ~behind
-        n_seen = 2 * seen[:, ok[fine]].sum(axis=(0, 2))  # residuals
-        stats[ok[fine]] = _uncertainty(R[ok[fine]], jac[fine], cost[fine], n_seen,
-                                       corner_sigma_px)
+        n_res = 2 * seen.sum(axis=(0, 2))  # residuals
+        fine = ok[~behind]
+        stats[fine], cov = _uncertainty(R[fine], jac[best[~behind]], cost[best[~behind]],
+                                        n_res[fine], corner_sigma_px)
+        # a PnP frame's mirror image: IPPE's other solution (refined) or the reflection
+        pnp = fine[view[fine, 0] >= 0]
+        has = np.isin(pnp, two)
+        o = other[np.searchsorted(two, pnp[has])]
+        alt = (R_fit[o], p_fit[o], res[o], jac[o])
+        close, R_m, p_m, res_m, jac_m = _mirror_images(
+            cameras, model, uv[:, pnp], seen[:, pnp], np.array(squares)[view[pnp, 1]],
+            view[pnp, 0], R[pnp], p[pnp], cov[np.searchsorted(fine, pnp)],
+            cost[best[np.searchsorted(ok, pnp)]], has, alt, corner_sigma_px)
+        frames = pnp[close]
+        mirror[frames] = True
+        R2[frames], p2[frames] = R_m, p_m
+        mirror_stats[frames], _ = _uncertainty(R_m, jac_m, _cost(res_m), n_res[frames],
+                                               corner_sigma_px)
     failed = np.array([bool(problem) for problem in problems], dtype=bool)
     R[failed], p[failed] = np.nan, np.nan
-    return PoseBatch(R, p, seen.any(axis=2).sum(axis=0), stats[:, 0], stats[:, 1:4],
-                     stats[:, 4:], tuple(problems))
+    R2[~mirror], p2[~mirror] = np.nan, np.nan  # IPPE's second solutions: mirrors only
+    n_cameras = seen.any(axis=2).sum(axis=0)
+    mirrors = PoseBatch(R2, p2, n_cameras, mirror_stats[:, 0], mirror_stats[:, 1:4],
+                        mirror_stats[:, 4:], tuple("" if m else "no mirror image fits as well"
+                                                   for m in mirror))
+    return PoseBatch(R, p, n_cameras, stats[:, 0], stats[:, 1:4], stats[:, 4:],
+                     tuple(problems), mirrors)
+
+
+def _mirror_images(cameras: Sequence[Camera], model: NDArray, uv: NDArray, seen: NDArray,
+                   quads: NDArray, camera: NDArray, R: NDArray, p: NDArray, cov: NDArray,
+                   cost: NDArray, has: NDArray, alt: tuple[NDArray, ...],
+                   corner_sigma_px: float) -> tuple[NDArray, ...]:
+    """The mirror images of K single-camera poses, where they fit about as well.
+
+    ``uv`` (C, K, P, 2), ``seen``, ``R``, ``p``, ``cov`` (their covariances) and ``cost``
+    are the frames' data and fitted poses; ``quads`` (K, 4) the square that PnP started
+    from and ``camera`` (K,) its camera; ``alt`` the R, p, residuals and Jacobian of IPPE's
+    other solution, refined, of the frames ``has`` (K,). That is the mirror image where it
+    is another minimum of the cost; where it refined onto the pose (one valley, which may
+    lie on the wrong side) or there was none, the mirror image is the pose reflected about
+    the line of sight to the square. Returns which frames have a mirror image (K,) and
+    its R, p, residuals and Jacobian there.
+    """
+    R_m, p_m = R.copy(), p.copy()
+    res_m = np.zeros((len(R), *alt[2].shape[1:]))
+    jac_m = np.zeros((len(R), *alt[3].shape[1:]))
+    R_m[has], p_m[has], res_m[has], jac_m[has] = alt
+    reflect = ~has
+    reflect[has] = ~((_distance2(R[has], p[has], R_m[has], p_m[has], cov[has])
+                      > _SAME_POSE**2) & np.isfinite(_cost(alt[2])))
+    centres = np.stack([cam.centre for cam in cameras])[camera[reflect]]
+    R_m[reflect], p_m[reflect] = _reflect(R[reflect], p[reflect], model[quads[reflect]],
+                                          centres)
+    res_m[reflect], jac_m[reflect] = _residuals(cameras, model, uv[:, reflect],
+                                                seen[:, reflect], R_m[reflect], p_m[reflect])
+    n_res = 2 * seen.sum(axis=(0, 2))
+    scale2 = np.maximum(cost / np.maximum(n_res - 6, 1),
+                        max(corner_sigma_px, _MIRROR_NOISE_PX) ** 2)
+    close = ((_cost(res_m) - cost <= _MIRROR_CHI2 * scale2)
+             & (_distance2(R, p, R_m, p_m, cov) > _SAME_POSE**2))
+    return close, R_m[close], p_m[close], res_m[close], jac_m[close]
+
+
+def _cost(res: NDArray) -> NDArray:
+    """Sums of squared residuals (N,) of residuals (N, ...); ``inf`` where NaN (a seen
+    point behind a camera)."""
+    cost = np.sum(res.reshape(len(res), int(np.prod(res.shape[1:]))) ** 2, axis=1)
+    return np.where(np.isfinite(cost), cost, np.inf)
+
+
+def _distance2(R1: NDArray, p1: NDArray, R2: NDArray, p2: NDArray, cov: NDArray) -> NDArray:
+    """Squared Mahalanobis distances (N,) of poses 2 from poses 1 under the covariances
+    (N, 6, 6) of poses 1 in their tangent; 0 where a covariance is singular (``inf``)."""
+    step = np.column_stack([Rotation.from_matrix(np.swapaxes(R1, 1, 2) @ R2).as_rotvec(),
+                            p2 - p1])
+    regular = np.isfinite(cov).all(axis=(1, 2))
+    out = np.zeros(len(step))
+    out[regular] = np.einsum("ni,ni->n", step[regular], np.linalg.solve(
+        cov[regular], step[regular][..., None])[..., 0])
+    return out
+
+
+def _reflect(R: NDArray, p: NDArray, quads: NDArray, centres: NDArray
+             ) -> tuple[NDArray, NDArray]:
+    """Poses (N) whose square ``quads`` (N, 4, 3, model frame) is turned to its mirror
+    image about the line of sight from the camera centre ``centres`` (N, 3): the square's
+    normal reflected about that line, its centre kept (the other pose of a square that a
+    camera sees nearly face-on)."""
+    middle = quads.mean(axis=1)
+    normal = np.cross(quads[:, 2] - quads[:, 0], quads[:, 3] - quads[:, 1])
+    normal = np.einsum("nij,nj->ni", R, normal / np.linalg.norm(normal, axis=1,
+                                                                keepdims=True))
+    at = np.einsum("nij,nj->ni", R, middle) + p
+    sight = at - centres
+    sight /= np.linalg.norm(sight, axis=1, keepdims=True)
+    image = 2 * np.einsum("ni,ni->n", normal, sight)[:, None] * sight - normal
+    axis = np.cross(normal, image)
+    sine = np.linalg.norm(axis, axis=1)
+    angle = np.arctan2(sine, np.einsum("ni,ni->n", normal, image))
+    turn = Rotation.from_rotvec(axis * (angle / np.maximum(sine, _TINY))[:, None]).as_matrix()
+    R_image = turn @ R
+    return R_image, at - np.einsum("nij,nj->ni", R_image, middle)
 
 
 def _uncertainty(R: NDArray, jac: NDArray, cost: NDArray, n_residuals: NDArray,
-                 corner_sigma_px: float) -> NDArray:
-    """RMS residual, sd of position and sd of yaw, pitch, roll, (N, 7), of fitted frames."""
+                 corner_sigma_px: float) -> tuple[NDArray, NDArray]:
+    """RMS residual, sd of position and sd of yaw, pitch, roll, (N, 7), of fitted frames,
+    and their covariances (N, 6, 6) in the tangent at the optimum (``inf``: singular)."""
     dof = n_residuals - 6
     sigma2 = np.maximum(np.where(dof > 0, cost / np.maximum(dof, 1), 0.0), corner_sigma_px**2)
     cov = sigma2[:, None, None] * _inverse(_normal(jac))
@@ -264,14 +421,15 @@ def _uncertainty(R: NDArray, jac: NDArray, cost: NDArray, n_residuals: NDArray,
     singular = ~np.isfinite(cov).all(axis=(1, 2))
     sd_a = np.where(singular[:, None], np.inf,
                     _euler_sd(R, np.where(singular[:, None, None], 0.0, cov[:, :3, :3])))
-    return np.column_stack([np.sqrt(cost / n_residuals), sd_p, sd_a])
+    return np.column_stack([np.sqrt(cost / n_residuals), sd_p, sd_a]), cov
 
 
 def _first_poses(cameras: Sequence[Camera], model: NDArray, uv: NDArray, seen: NDArray,
                  squares: list[list[int]], todo: NDArray, R: NDArray, p: NDArray,
-                 problems: list[str]) -> None:
+                 R2: NDArray, p2: NDArray, view: NDArray, problems: list[str]) -> None:
     """Fill in place ``R``, ``p`` (or ``problems``) of the frames ``todo`` (N,): Kabsch on
-    triangulated points, else PnP on the first square one camera sees whole."""
+    triangulated points, else PnP on the first square one camera sees whole, whose second
+    solution, if any, goes into ``R2``, ``p2``, and the camera and square into ``view``."""
     todo = np.flatnonzero(todo)
     if len(cameras) >= 2 and todo.size:
         points = triangulate(cameras, uv[:, todo].reshape(len(cameras), -1, 2))
@@ -289,9 +447,13 @@ def _first_poses(cameras: Sequence[Camera], model: NDArray, uv: NDArray, seen: N
             continue
         c, q = whole[0]
         try:
-            R[i], p[i] = _pnp_square(cameras[c], model[q], uv[c, i, q])
+            Rs, ps = _pnp_square(cameras[c], model[q], uv[c, i, q])
         except GeometryError as err:
             problems[i] = err.message
+            continue
+        R[i], p[i], view[i] = Rs[0], ps[0], (c, squares.index(q))
+        if len(Rs) > 1:
+            R2[i], p2[i] = Rs[1], ps[1]
 
 
 def _residuals(cameras: Sequence[Camera], model: NDArray, uv: NDArray, seen: NDArray,

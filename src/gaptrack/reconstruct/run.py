@@ -10,6 +10,11 @@ Poses are computed in the calibration frame and expressed in the track frame of 
 config (``[track]``). The body pose is fitted to the corners of all its tags at once
 (tags placed in the body frame, origin at the CoM); the head is the body model's head
 point.
+
+A single-camera pose whose mirror image fits its corners about as well is decided by the
+neighbouring frames once all frames are fitted (:func:`resolve_mirrors`): the image whose
+rotation is clearly nearer the poses of the nearest unambiguous frames is kept, and where
+they cannot tell, the frame gets no pose rather than a guess.
 """
 
 from __future__ import annotations
@@ -20,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
 
 from gaptrack.config import PipelineConfig
 from gaptrack.errors import InputError
@@ -32,6 +39,15 @@ from gaptrack.tags.codebook import TAG_CORNERS
 from gaptrack.tags.run import DetectOptions, camera_name, detect_files
 
 Progress = Callable[[str, int, int], None]
+
+MIRROR_WINDOW_S = 0.05
+"""Unambiguous frames at most this far (25 frames at 500 frames/s) from a single-camera
+frame with two mirror-image poses may decide between them (:func:`resolve_mirrors`). To
+mislead the decision the body must turn by two thirds of the angle between the images in
+that time, past a reference on one side or unevenly between references on both."""
+_MIRROR_RATIO = 0.5
+"""One image is clearly nearer the reference rotation when its angle to it is at most
+this fraction of the other's."""
 
 
 @dataclass(frozen=True)
@@ -85,9 +101,13 @@ def check_inputs(videos: Sequence[Path], cameras: Sequence[Camera],
 
 def _pose_row(frame: int, fps: float, pose: TagPose | None, config: PipelineConfig,
               extra: dict) -> dict:
+    """A ``poses`` or ``body`` row (track frame) of a pose, with ``extra`` columns; the
+    pose's mirror image, if it has one, as a whole row under ``"_mirror"``."""
     row = {"frame": frame, "time_s": frame / fps, **extra}
     if pose is None:
         return row
+    if pose.mirror is not None:
+        row["_mirror"] = _pose_row(frame, fps, pose.mirror, config, extra)
     R = config.track.rotation_to_track(pose.R)
     p = config.track.to_track(pose.p)
     yaw, pitch, roll = matrix_to_euler(R)
@@ -213,15 +233,26 @@ class PoseSolver:
                             + " ignored: no video or calibration of them in this trial")
         self.solved.update(self._solve([f for f in range(self.n_frames)
                                         if f not in self.solved]))
-        tag_rows, body_rows = [], []
-        for f in range(self.n_frames):
-            rows, body_row, frame_warnings = self.solved[f]
-            tag_rows += rows
-            body_rows.append(body_row)
-            warnings += frame_warnings
         body = self.config.body
+        frames = [self.solved[f] for f in range(self.n_frames)]
+        for _, _, frame_warnings in frames:
+            warnings += frame_warnings
+        window = max(1, round(MIRROR_WINDOW_S * self.config.fps))
+        series = {f"tag {tag.tag_id}": [rows[t] for rows, _, _ in frames]
+                  for t, tag in enumerate(body.tags)}
+        series["body"] = [body_row for _, body_row, _ in frames]
+        for name, rows in series.items():
+            series[name], resolved, dropped = resolve_mirrors(rows, window)
+            if dropped.size:
+                warnings.append(
+                    f"{name}: {dropped.size} single-camera frame(s) left without a pose: two "
+                    f"mirror-image poses fit equally well and no unambiguous frame within "
+                    f"{window} frames tells them apart (frames {_frame_list(dropped)}; "
+                    f"{resolved.size} other such frame(s) decided by their neighbours)")
+        body_rows = series.pop("body")
         if not any(r.get("_p") is not None for r in body_rows):
             warnings.append(f"the body's tag(s) {body.tag_ids} were never seen")
+        tag_rows = [rows[f] for f in range(self.n_frames) for rows in series.values()]
         return _poses_frame(tag_rows), _body_frame(body_rows, body), warnings
 
     def _solve(self, frames: list[int]) -> dict[int, tuple[list[dict], dict, list[str]]]:
@@ -244,6 +275,7 @@ class PoseSolver:
         seen_tags = np.isfinite(uv[..., 0]).reshape(len(names), n, -1, 4).any(axis=(0, 3))
         start_R, start_p = np.full((n, 3, 3), np.nan), np.full((n, 3), np.nan)
         n_posed = np.zeros(n, dtype=int)
+        n_clear = np.zeros(n, dtype=int)  # tags posed without a mirror image
         for t, tag in enumerate(body.tags):
             fits = fit_poses(cameras, tag.size_m * TAG_CORNERS, uv[:, :, 4 * t:4 * t + 4])
             for i, f in enumerate(frames):
@@ -258,8 +290,11 @@ class PoseSolver:
             R = fits.R[posed] @ tag.R.T
             start_R[posed], start_p[posed] = R, fits.p[posed] - R @ tag.centre
             n_posed += posed
-        several = n_posed != 1
-        start_R[several], start_p[several] = np.nan, np.nan
+            n_clear += posed & ~fits.ambiguous
+        # several tags posed (a joint fit), or one with a mirror image (the body fit's own
+        # PnP then finds the body's mirror image, with the body's uncertainty)
+        fresh = (n_posed != 1) | (n_clear == 0)
+        start_R[fresh], start_p[fresh] = np.nan, np.nan
         model = np.vstack([tag.corners() for tag in body.tags])
         bodies = fit_poses(cameras, model, uv, initial=(start_R, start_p))
         solved = {}
@@ -272,6 +307,92 @@ class PoseSolver:
                 "n_cameras": 0 if bpose is None else bpose.n_cameras})
             solved[f] = tag_rows[i], body_row, warnings[i]
         return solved
+
+
+def resolve_mirrors(rows: list[dict], window: int) -> tuple[list[dict], NDArray[np.intp],
+                                                            NDArray[np.intp]]:
+    """Decide between the two mirror-image poses of ambiguous single-camera frames.
+
+    Parameters
+    ----------
+    rows : list of dict
+        One object's pose rows (:func:`_pose_row`), one per trial frame in order; an
+        ambiguous frame's row holds its mirror image's row under ``"_mirror"``.
+    window : int
+        How many frames away a reference may be.
+
+    Returns
+    -------
+    rows : the rows, each ambiguous one replaced by the row of the image chosen, or by a
+        row without a pose (``n_cameras`` 0); none holds ``"_mirror"`` any more.
+    resolved, dropped : the ambiguous frames decided, and those left without a pose.
+
+    The references are the frames with an unambiguous pose (from two or more cameras, or
+    from one camera that tells the images apart). The reference rotation of a frame is
+    interpolated (slerp) between the nearest references before and after it within
+    ``window`` frames, or is the one such reference on one side. An image is chosen when
+    its rotation angle to the reference is at most ``_MIRROR_RATIO`` of the other's (so
+    the image chosen is never the one on the far side of the reference). A frame with no
+    reference within reach, or whose reference cannot tell (a square nearly exactly
+    face-on, or a fit far from both), gets no pose: a wrong pitch sign would look like a
+    plausible measurement. The chosen image keeps its own standard deviations: with the
+    side known they match the scatter of its errors. References are never resolved
+    frames, so the outcome does not depend on the order frames are visited.
+    """
+    ambiguous = np.array([i for i, r in enumerate(rows) if "_mirror" in r], dtype=np.intp)
+    reference = np.array([i for i, r in enumerate(rows)
+                          if r.get("_R") is not None and "_mirror" not in r], dtype=np.intp)
+    choice = np.zeros(ambiguous.size, dtype=int)  # 0: no pose, 1: the pose, 2: its image
+    if ambiguous.size and reference.size:
+        k = np.searchsorted(reference, ambiguous)
+        before = reference[np.maximum(k - 1, 0)]
+        after = reference[np.minimum(k, reference.size - 1)]
+        has_before = (k > 0) & (ambiguous - before <= window)
+        has_after = (k < reference.size) & (after - ambiguous <= window)
+        near = np.flatnonzero(has_before | has_after)
+        # the reference rotation: slerp between the references on both sides, else the one
+        first = np.where(has_before, before, after)
+        second = np.where(has_before & has_after, after, first)[near]
+        first = first[near]
+        fraction = (ambiguous[near] - first) / np.maximum(second - first, 1)
+        R1, R2 = _rotations(rows, first), _rotations(rows, second)
+        turn = Rotation.from_matrix(np.swapaxes(R1, 1, 2) @ R2).as_rotvec()
+        R_ref = R1 @ Rotation.from_rotvec(fraction[:, None] * turn).as_matrix()
+        to_pose = _angle(R_ref, _rotations(rows, ambiguous[near]))
+        to_image = _angle(R_ref, _rotations([r.get("_mirror", r) for r in rows],
+                                            ambiguous[near]))
+        choice[near] = np.select([to_pose <= _MIRROR_RATIO * to_image,
+                                  to_image <= _MIRROR_RATIO * to_pose], [1, 2], 0)
+    out = list(rows)
+    for i, chosen in zip(ambiguous, choice, strict=True):
+        row = rows[i]
+        if chosen == 0:
+            out[i] = {k: v for k, v in row.items() if k in _NO_POSE_KEYS} | {"n_cameras": 0}
+        elif chosen == 2:
+            out[i] = row["_mirror"]
+        else:
+            out[i] = {k: v for k, v in row.items() if k != "_mirror"}
+    return out, ambiguous[choice > 0], ambiguous[choice == 0]
+_NO_POSE_KEYS = frozenset({"frame", "time_s", "tag_id", "n_tags"})
+"""Row entries that do not come from the pose (kept when a frame loses its pose)."""
+
+
+def _rotations(rows: list[dict], frames: NDArray[np.intp]) -> NDArray:
+    """The rotations (K, 3, 3) of the rows ``frames``."""
+    return np.array([rows[i]["_R"] for i in frames]).reshape(-1, 3, 3)
+
+
+def _angle(A: NDArray, B: NDArray) -> NDArray:
+    """Rotation angles (N,) between rotations A and B (N, 3, 3)."""
+    return np.linalg.norm(Rotation.from_matrix(np.swapaxes(A, 1, 2) @ B).as_rotvec(), axis=1)
+
+
+def _frame_list(frames: NDArray[np.intp], most: int = 10) -> str:
+    """Frames as ranges, ``"3-9, 40"``, at most ``most`` ranges then ``", ..."``."""
+    breaks = np.flatnonzero(np.diff(frames) != 1) + 1
+    runs = [(int(r[0]), int(r[-1])) for r in np.split(frames, breaks)]
+    text = ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in runs[:most])
+    return text + (", ..." if len(runs) > most else "")
 
 
 def trial_kinematics(body_table: pd.DataFrame, config: PipelineConfig, *,
