@@ -1,22 +1,33 @@
-"""Poses that must not be plausible wrong numbers (issue 17): a single-camera tag's
-mirror-image pose."""
+"""Poses that must not be plausible wrong numbers (issue 17): a body tag whose corners
+disagree with the other tags, and a single-camera tag's mirror-image pose."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 import gaptrack.reconstruct.run as run
 from gaptrack.config import load_config
 from gaptrack.geometry import Camera, euler_to_matrix, matrix_to_euler
-from gaptrack.reconstruct.pose import fit_poses
+from gaptrack.reconstruct.pose import fit_poses, fit_poses_robust
+from gaptrack.synth.presets import ROBOT
+from gaptrack.tags.placement import TagPlacement
 
 PIPELINES = Path(__file__).resolve().parents[1] / "pipelines"
+ROBOT_CAMERAS = ROBOT.cameras()
+TAILED = load_config(PIPELINES / "tailed-robot.toml")
 ANIMAL = load_config(PIPELINES / "animal.toml")
+THIRD_TAG = TagPlacement(77, 0.04, euler_to_matrix(0.0, 0.0, 0.3),
+                         np.array([0.0, -0.06, 0.02]))
+THREE_TAGS = dataclasses.replace(TAILED, body=dataclasses.replace(
+    TAILED.body, tags=(*TAILED.body.tags, THIRD_TAG)))
 # a camera straight above the track and one from the side: a body pitched by 5 degrees
 # shows its tag nearly face-on to the first
 TOP = Camera.look_at("dorsal1", [0.0, 0.0, 0.5], [0.0, 0.0, 0.0], width=1280, height=1024,
@@ -63,6 +74,109 @@ def _rotations(table: pd.DataFrame) -> np.ndarray:
 def _angle_deg(A, B) -> np.ndarray:
     return np.degrees(np.linalg.norm(
         Rotation.from_matrix(np.swapaxes(A, -1, -2) @ B).as_rotvec(), axis=-1))
+
+
+def _random_poses(rng, n):
+    R = np.stack([euler_to_matrix(rng.uniform(-0.4, 0.4), rng.uniform(-0.3, 0.3),
+                                  rng.uniform(-0.2, 0.2)) for _ in range(n)])
+    return R, np.column_stack([rng.uniform(-0.02, 0.05, n), rng.uniform(-0.02, 0.02, n),
+                               np.full(n, 0.03)])
+
+
+@pytest.mark.parametrize("config, bad", [(TAILED, 1), (THREE_TAGS, 2), (THREE_TAGS, 0)],
+                         ids=["two tags", "three tags, third bad", "three tags, first bad"])
+def test_a_tag_displaced_in_every_camera_is_left_out(monkeypatch, config, bad):
+    """One tag's corners 20 px off in every camera (a misread or misplaced detection):
+    the body pose is that of the other tags, within the normal accuracy of the truth, the
+    column ``n_tags_dropped`` and one warning say so. Fitting all tags as they come is
+    6 mm and several degrees off."""
+    rng = np.random.default_rng(11)
+    n = 12
+    R, p = _random_poses(rng, n)
+    uv = _corners(ROBOT_CAMERAS, config, R, p, rng, 0.2)
+    uv[:, :, 4 * bad:4 * bad + 4] += [20.0, 0.0]
+    _, body, warnings = _estimate(monkeypatch, ROBOT_CAMERAS, config,
+                                  _detections(ROBOT_CAMERAS, config, uv), n)
+    assert body.n_tags.tolist() == [len(config.body.tags)] * n
+    assert body.n_tags_dropped.tolist() == [1] * n
+    bad_id = config.body.tags[bad].tag_id
+    assert [w for w in warnings if "disagree" in w] == [
+        f"body: {n} frame(s) with a tag whose corners disagree with the other tags, left "
+        f"out of the body fit (tag {bad_id}: {n})"]
+    com = body[["com_x_m", "com_y_m", "com_z_m"]].to_numpy(float)
+    assert np.abs(com - p).max() < 1e-3
+    assert _angle_deg(_rotations(body), R).max() < 0.5
+    assert body.reproj_rms_px.max() < 0.5
+    # the same as fitting the good tags alone
+    good = uv.copy()
+    good[:, :, 4 * bad:4 * bad + 4] = np.nan
+    model = np.vstack([tag.corners() for tag in config.body.tags])
+    alone = fit_poses(ROBOT_CAMERAS, model, good)
+    np.testing.assert_allclose(com, alone.p, atol=1e-9)
+    # what the fit of all tags would have given
+    naive = fit_poses(ROBOT_CAMERAS, model, uv)
+    assert np.linalg.norm(naive.p - p, axis=1).mean() > 3e-3
+
+
+def test_a_tag_detected_in_another_place_is_left_out_of_three():
+    """A self-consistent wrong tag (its corners those of a tag 3 cm and 25 degrees away,
+    so its own fit is fine): the other two tags agree, and it is left out."""
+    rng = np.random.default_rng(12)
+    R, p = _random_poses(rng, 10)
+    model = np.vstack([tag.corners() for tag in THREE_TAGS.body.tags])
+    uv = _corners(ROBOT_CAMERAS, THREE_TAGS, R, p, rng, 0.2)
+    moved_R = R @ euler_to_matrix(0.0, 0.0, np.radians(25.0))
+    wrong = _corners(ROBOT_CAMERAS, THREE_TAGS, moved_R, p + np.array([0.03, 0.0, 0.0]), rng, 0.2)
+    uv[:, :, 8:] = wrong[:, :, 8:]
+    fit = fit_poses_robust(ROBOT_CAMERAS, model, uv,
+                           groups=[range(0, 4), range(4, 8), range(8, 12)])
+    assert fit.dropped.tolist() == [[False, False, True]] * 10
+    assert not fit.unresolved.any()
+    assert np.abs(fit.poses.p - p).max() < 1e-3
+    assert _angle_deg(fit.poses.R, R).max() < 0.5
+
+
+def test_two_disagreeing_tags_with_no_one_to_blame_keep_their_error(monkeypatch):
+    """Two tags that each fit well on their own but not together: neither can be blamed,
+    so the joint fit stays, with its high RMS for the kinematics to reject, and a
+    warning; nothing is dropped."""
+    rng = np.random.default_rng(13)
+    n = 6
+    R, p = _random_poses(rng, n)
+    uv = _corners(ROBOT_CAMERAS, TAILED, R, p, rng, 0.2)
+    wrong = _corners(ROBOT_CAMERAS, TAILED, R, p + np.array([0.02, 0.0, 0.0]), rng, 0.2)
+    uv[:, :, 4:] = wrong[:, :, 4:]
+    poses, body, warnings = _estimate(monkeypatch, ROBOT_CAMERAS, TAILED,
+                                      _detections(ROBOT_CAMERAS, TAILED, uv), n)
+    assert (body.n_tags_dropped == 0).all()
+    assert (body.reproj_rms_px > 5).all()
+    assert (poses.reproj_rms_px < 0.5).all()  # each tag's own fit is fine
+    assert [w for w in warnings if "disagree" in w] == [
+        f"body: {n} frame(s) whose tags disagree with no single tag to blame, kept with "
+        f"their reprojection error (up to {body.reproj_rms_px.max():.1f} px; frames 0-5)"]
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.sampled_from([0.0, 0.1, 0.3]),
+       st.sampled_from(["two tags", "three tags", "three tags, one hidden"]))
+def test_a_clean_multi_tag_fit_is_unchanged(seed, sigma_px, case):
+    """Tags that agree (noise up to 0.3 px, some corners unseen, a tag hidden from every
+    camera): the robust fit is the plain fit, bit for bit, and drops nothing."""
+    rng = np.random.default_rng(seed)
+    config = TAILED if case == "two tags" else THREE_TAGS
+    R, p = _random_poses(rng, 8)
+    model = np.vstack([tag.corners() for tag in config.body.tags])
+    uv = _corners(ROBOT_CAMERAS, config, R, p, rng, sigma_px)
+    uv[0, :3, :5] = np.nan  # some corners unseen by one camera
+    if case == "three tags, one hidden":
+        uv[:, 4:6, 8:] = np.nan
+    groups = [range(4 * t, 4 * t + 4) for t in range(len(config.body.tags))]
+    robust = fit_poses_robust(ROBOT_CAMERAS, model, uv, groups=groups)
+    plain = fit_poses(ROBOT_CAMERAS, model, uv)
+    assert not robust.dropped.any() and not robust.unresolved.any()
+    for name in ("R", "p", "reproj_rms_px", "sd_position_m", "sd_angles_rad", "n_cameras"):
+        assert np.array_equal(getattr(robust.poses, name), getattr(plain, name)), name
+    assert robust.poses.problems == plain.problems
 
 
 def _face_on_trial(seed, n=200, every=8):

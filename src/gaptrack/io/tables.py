@@ -177,8 +177,9 @@ BODY = TableSchema("body", "trial frame of the body (NaN where no tag was seen)"
 frame int64 - | trial frame
 time_s float64 s | frame / fps
 """ + _BODY_POSE_COLS + """n_tags int64 - | body tags seen in this frame
-n_cameras int64 - | cameras that saw at least one body tag
-reproj_rms_px float64 px | RMS reprojection error of all body-tag corners
+n_tags_dropped int64 - | seen tags left out of the fit: their corners disagreed with the other tags
+n_cameras int64 - | cameras that saw the body tags fitted (0: no pose)
+reproj_rms_px float64 px | RMS reprojection error of the body-tag corners fitted
 """ + _SD_COLS.replace("of x (", "of the CoM x (")))
 
 KINEMATICS = TableSchema("kinematics", "trial frame, 4-frame averaged (docs/kinematics.md)",

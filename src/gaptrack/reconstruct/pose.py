@@ -29,12 +29,16 @@ solutions). Both are refined; the better is the pose, and where the other fits a
 well and is a different pose it is returned too (``PoseBatch.mirror``), for the caller
 to choose with more context (:class:`gaptrack.reconstruct.run.PoseSolver` uses the
 neighbouring frames) rather than a coin flip of the noise.
+
+An object made of several groups of points (a body's tags) is fitted by
+:func:`fit_poses_robust`, which leaves out a group that disagrees with the others (a
+misread tag, or one detected in a wrong place) instead of letting it pull the pose.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import cv2
 import numpy as np
@@ -75,6 +79,15 @@ covariance of the first) are the same: IPPE's second solution refined onto the f
 a mirror image that is the pose itself (a square exactly face-on). Not more: near
 face-on the Gauss-Newton covariance understates how loosely the tilt is held, so a
 mirror image a standard deviation away can still be the right pose."""
+DISAGREE_RMS_PX = 1.0
+"""A fit over several groups of points (a body's tags) with an RMS residual above this,
+ten times the corner noise floor and 20 times the residual of a clean studio fit, has a
+group that may disagree with the others (:func:`fit_poses_robust`)."""
+_BLAME_RATIO, _BLAME_FLOOR_PX = 3.0, 0.3
+"""A group is to blame for a disagreement when the fit without it is within
+``DISAGREE_RMS_PX`` and every fit without another group has an RMS at least
+``_BLAME_RATIO`` times that and ``_BLAME_FLOOR_PX`` (above the corner noise): the others
+are then inconsistent among themselves, not just noisier."""
 
 
 @dataclass(frozen=True)
@@ -161,6 +174,29 @@ class PoseBatch:
         mirror = None if self.mirror is None else self.mirror.pose(i)
         return TagPose(self.R[i], self.p[i], n_cameras, float(self.reproj_rms_px[i]),
                        self.sd_position_m[i], self.sd_angles_rad[i], n_cameras == 1, mirror)
+
+    def take(self, rows: NDArray[np.intp]) -> PoseBatch:
+        """The frames ``rows`` of this batch, as a batch."""
+        values = {f.name: getattr(self, f.name) for f in fields(self)}
+        values.update({name: values[name][rows] for name in _ARRAYS})
+        values["problems"] = tuple(self.problems[i] for i in rows)
+        values["mirror"] = None if self.mirror is None else self.mirror.take(rows)
+        return PoseBatch(**values)
+
+    def put(self, rows: NDArray[np.intp], other: PoseBatch) -> PoseBatch:
+        """This batch with its frames ``rows`` replaced by the frames of ``other``."""
+        values = {name: getattr(self, name).copy() for name in _ARRAYS}
+        for name in _ARRAYS:
+            values[name][rows] = getattr(other, name)
+        problems = list(self.problems)
+        for i, problem in zip(rows, other.problems, strict=True):
+            problems[i] = problem
+        mirror = None if self.mirror is None else self.mirror.put(rows, other.mirror)
+        return PoseBatch(**values, problems=tuple(problems), mirror=mirror)
+
+
+_ARRAYS = ("R", "p", "n_cameras", "reproj_rms_px", "sd_position_m", "sd_angles_rad")
+"""The per-frame array fields of a PoseBatch."""
 
 
 @dataclass(frozen=True)
@@ -408,6 +444,88 @@ def _reflect(R: NDArray, p: NDArray, quads: NDArray, centres: NDArray
     turn = Rotation.from_rotvec(axis * (angle / np.maximum(sine, _TINY))[:, None]).as_matrix()
     R_image = turn @ R
     return R_image, at - np.einsum("nij,nj->ni", R_image, middle)
+
+
+@dataclass(frozen=True)
+class RobustFit:
+    """Poses of an object of several point groups (:func:`fit_poses_robust`).
+
+    Attributes
+    ----------
+    poses : PoseBatch
+        The poses, N frames; a frame with a dropped group is fitted to the others only.
+    dropped : ndarray of bool, shape (N, G)
+        The groups left out of each frame's fit because they disagreed with the others.
+    unresolved : ndarray of bool, shape (N,)
+        Frames whose groups disagree (RMS above ``DISAGREE_RMS_PX``) but no single group
+        could be blamed: they keep the fit of all groups, and its high RMS.
+    """
+
+    poses: PoseBatch
+    dropped: NDArray[np.bool_]
+    unresolved: NDArray[np.bool_]
+
+
+def fit_poses_robust(cameras: Sequence[Camera], model: ArrayLike, uv: ArrayLike, *,
+                     groups: Sequence[Sequence[int]],
+                     initial: tuple[ArrayLike, ArrayLike] | None = None,
+                     corner_sigma_px: float = 0.1) -> RobustFit:
+    """:func:`fit_poses` of an object of several groups of points (a body's tags), leaving
+    out a group that disagrees with the others.
+
+    A frame whose fit over two or more seen groups has an RMS residual above
+    ``DISAGREE_RMS_PX`` is fitted again without each of its groups in turn (from a fresh
+    first pose of the remaining points; a fit whose uncertainty is infinite counts as
+    failed). When the best of these fits is within that limit and every other is clearly
+    worse (``_BLAME_RATIO``, ``_BLAME_FLOOR_PX``), the group it leaves out is to blame:
+    that group is dropped and that fit is the frame's pose. Otherwise (two tags that each
+    fit well alone but not together, or several bad tags) the frame keeps its fit
+    (``unresolved``). Frames within the limit are :func:`fit_poses`'s unchanged, so a
+    clean fit is the same bit for bit.
+
+    Parameters
+    ----------
+    cameras, model, uv, initial, corner_sigma_px
+        As for :func:`fit_poses` (default squares: consecutive groups of 4 points).
+    groups : sequence of index sequences, length G
+        Model points of each group.
+    """
+    model = np.asarray(model, dtype=float)
+    uv = np.asarray(uv, dtype=float)
+    poses = fit_poses(cameras, model, uv, initial=initial, corner_sigma_px=corner_sigma_px)
+    members = np.zeros((len(groups), len(model)), dtype=bool)
+    for g, points in enumerate(groups):
+        members[g, list(points)] = True
+    n = uv.shape[1]
+    dropped = np.zeros((n, len(groups)), dtype=bool)
+    seen = np.isfinite(uv).all(axis=-1).any(axis=0)  # (N, P)
+    seen_groups = (seen.astype(int) @ members.T.astype(int)) > 0  # (N, G)
+    todo = np.flatnonzero((poses.reproj_rms_px > DISAGREE_RMS_PX)
+                          & (seen_groups.sum(axis=1) >= 2))
+    if not todo.size:
+        return RobustFit(poses, dropped, np.zeros(n, dtype=bool))
+    row, group = np.nonzero(seen_groups[todo])  # every (frame, group) to leave out
+    without = uv[:, todo[row]].copy()
+    without[:, members[group]] = np.nan
+    fits = fit_poses(cameras, model, without, corner_sigma_px=corner_sigma_px)
+    determined = (np.array([not problem for problem in fits.problems], dtype=bool)
+                  & np.isfinite(fits.sd_angles_rad).all(axis=1)
+                  & np.isfinite(fits.sd_position_m).all(axis=1))
+    rms = np.full((todo.size, len(groups)), np.inf)
+    rms[row[determined], group[determined]] = fits.reproj_rms_px[determined]
+    order = np.argsort(rms, axis=1)
+    best, second = np.take_along_axis(rms, order[:, :2], axis=1).T
+    blamed = (best <= DISAGREE_RMS_PX) & (second >= np.maximum(_BLAME_RATIO * best,
+                                                               _BLAME_FLOOR_PX))
+    culprit = order[blamed, 0]
+    fit_of = np.full((todo.size, len(groups)), -1)
+    fit_of[row, group] = np.arange(row.size)
+    frames = todo[blamed]
+    poses = poses.put(frames, fits.take(fit_of[blamed, culprit]))
+    dropped[frames, culprit] = True
+    unresolved = np.zeros(n, dtype=bool)
+    unresolved[todo[~blamed]] = True
+    return RobustFit(poses, dropped, unresolved)
 
 
 def _uncertainty(R: NDArray, jac: NDArray, cost: NDArray, n_residuals: NDArray,

@@ -8,8 +8,9 @@ frame nobody saw stays a row of NaN (``n_cameras = 0``): nothing is interpolated
 
 Poses are computed in the calibration frame and expressed in the track frame of the
 config (``[track]``). The body pose is fitted to the corners of all its tags at once
-(tags placed in the body frame, origin at the CoM); the head is the body model's head
-point.
+(tags placed in the body frame, origin at the CoM), leaving out a tag that disagrees with
+the others (:func:`gaptrack.reconstruct.pose.fit_poses_robust`); the head is the body
+model's head point.
 
 A single-camera pose whose mirror image fits its corners about as well is decided by the
 neighbouring frames once all frames are fitted (:func:`resolve_mirrors`): the image whose
@@ -34,7 +35,7 @@ from gaptrack.geometry.camera import Camera
 from gaptrack.geometry.rotations import matrix_to_euler
 from gaptrack.io.media import probe, probe_all
 from gaptrack.io.tables import BODY, POSES
-from gaptrack.reconstruct.pose import TagPose, fit_poses
+from gaptrack.reconstruct.pose import TagPose, fit_poses, fit_poses_robust
 from gaptrack.tags.codebook import TAG_CORNERS
 from gaptrack.tags.run import DetectOptions, camera_name, detect_files
 
@@ -250,6 +251,7 @@ class PoseSolver:
                     f"{window} frames tells them apart (frames {_frame_list(dropped)}; "
                     f"{resolved.size} other such frame(s) decided by their neighbours)")
         body_rows = series.pop("body")
+        warnings += _outlier_warnings(body_rows)
         if not any(r.get("_p") is not None for r in body_rows):
             warnings.append(f"the body's tag(s) {body.tag_ids} were never seen")
         tag_rows = [rows[f] for f in range(self.n_frames) for rows in series.values()]
@@ -296,15 +298,21 @@ class PoseSolver:
         fresh = (n_posed != 1) | (n_clear == 0)
         start_R[fresh], start_p[fresh] = np.nan, np.nan
         model = np.vstack([tag.corners() for tag in body.tags])
-        bodies = fit_poses(cameras, model, uv, initial=(start_R, start_p))
+        fit = fit_poses_robust(cameras, model, uv, initial=(start_R, start_p),
+                               groups=[range(4 * t, 4 * t + 4) for t in range(len(body.tags))])
+        bodies = fit.poses
         solved = {}
         for i, f in enumerate(frames):
             bpose = bodies.pose(i)
             if seen_tags[i].any() and bpose is None:
                 warnings[i].append(f"frame {f}, body: {bodies.problems[i]}")
             body_row = _pose_row(f, config.fps, bpose, config, {
-                "n_tags": int(seen_tags[i].sum()),
+                "n_tags": int(seen_tags[i].sum()), "n_tags_dropped": int(fit.dropped[i].sum()),
                 "n_cameras": 0 if bpose is None else bpose.n_cameras})
+            body_row["_dropped"] = [tag.tag_id for tag, d in zip(body.tags, fit.dropped[i],
+                                                                 strict=True) if d]
+            if fit.unresolved[i]:
+                body_row["_unresolved"] = True
             solved[f] = tag_rows[i], body_row, warnings[i]
         return solved
 
@@ -369,12 +377,15 @@ def resolve_mirrors(rows: list[dict], window: int) -> tuple[list[dict], NDArray[
         if chosen == 0:
             out[i] = {k: v for k, v in row.items() if k in _NO_POSE_KEYS} | {"n_cameras": 0}
         elif chosen == 2:
-            out[i] = row["_mirror"]
+            out[i] = row["_mirror"] | {k: v for k, v in row.items() if k in _BOOKKEEPING}
         else:
             out[i] = {k: v for k, v in row.items() if k != "_mirror"}
     return out, ambiguous[choice > 0], ambiguous[choice == 0]
-_NO_POSE_KEYS = frozenset({"frame", "time_s", "tag_id", "n_tags"})
+_NO_POSE_KEYS = frozenset({"frame", "time_s", "tag_id", "n_tags", "n_tags_dropped",
+                           "_dropped", "_unresolved"})
 """Row entries that do not come from the pose (kept when a frame loses its pose)."""
+_BOOKKEEPING = frozenset({"_dropped", "_unresolved"})
+"""Row entries of the frame's fit, not of one pose (kept when the mirror image is taken)."""
 
 
 def _rotations(rows: list[dict], frames: NDArray[np.intp]) -> NDArray:
@@ -393,6 +404,26 @@ def _frame_list(frames: NDArray[np.intp], most: int = 10) -> str:
     runs = [(int(r[0]), int(r[-1])) for r in np.split(frames, breaks)]
     text = ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in runs[:most])
     return text + (", ..." if len(runs) > most else "")
+
+
+def _outlier_warnings(body_rows: list[dict]) -> list[str]:
+    """One line on the frames with a tag left out of the body fit, one on the frames whose
+    tags disagree with no tag to blame."""
+    dropped = [r["_dropped"] for r in body_rows if r.get("_dropped")]
+    out = []
+    if dropped:
+        ids = sorted({i for d in dropped for i in d})
+        counts = ", ".join(f"tag {i}: {sum(i in d for d in dropped)}" for i in ids)
+        out.append(f"body: {len(dropped)} frame(s) with a tag whose corners disagree with the "
+                   f"other tags, left out of the body fit ({counts})")
+    unresolved = [r for r in body_rows if r.get("_unresolved")]
+    if unresolved:
+        worst = max(r.get("reproj_rms_px", np.nan) for r in unresolved)
+        frames = np.array([r["frame"] for r in unresolved], dtype=np.intp)
+        out.append(f"body: {len(unresolved)} frame(s) whose tags disagree with no single tag "
+                   f"to blame, kept with their reprojection error (up to {worst:.1f} px; "
+                   f"frames {_frame_list(frames)})")
+    return out
 
 
 def trial_kinematics(body_table: pd.DataFrame, config: PipelineConfig, *,
@@ -441,9 +472,10 @@ def _body_frame(rows: list[dict], body) -> pd.DataFrame:
     out = []
     for r in rows:
         row = {k: r.get(k, np.nan) for k in ("frame", "time_s", "yaw_deg", "pitch_deg",
-                                             "roll_deg", "n_tags", "n_cameras",
-                                             "reproj_rms_px", "sd_x_mm", "sd_y_mm", "sd_z_mm",
-                                             "sd_yaw_deg", "sd_pitch_deg", "sd_roll_deg")}
+                                             "roll_deg", "n_tags", "n_tags_dropped",
+                                             "n_cameras", "reproj_rms_px", "sd_x_mm",
+                                             "sd_y_mm", "sd_z_mm", "sd_yaw_deg",
+                                             "sd_pitch_deg", "sd_roll_deg")}
         row["single_camera"] = bool(r.get("single_camera", False))
         com = r.get("_p")
         if com is None:
@@ -454,4 +486,5 @@ def _body_frame(rows: list[dict], body) -> pd.DataFrame:
                     "head_x_m": head[0], "head_y_m": head[1], "head_z_m": head[2]})
         out.append(row)
     df = pd.DataFrame(out)[BODY.names]
-    return df.astype({"frame": "int64", "n_tags": "int64", "n_cameras": "int64"})
+    return df.astype({"frame": "int64", "n_tags": "int64", "n_tags_dropped": "int64",
+                      "n_cameras": "int64"})
