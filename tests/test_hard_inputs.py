@@ -47,12 +47,15 @@ codebook = "master"
 [track]
 origin_m = [0.0, 0.0, 0.0]
 yaw_deg = 0.0
+gap_depth_m = 0.035
 
 [body]
 length_m = 0.05
 mass_kg = 0.0025
 hip_height_m = 0.005
 head_m = [0.025, 0.0, 0.0]
+width_m = 0.023
+height_m = 0.007
 
 [[body.tags]]
 id = 2615
@@ -95,7 +98,7 @@ def _write(folder: Path, text: str, name: str = "session.toml") -> Path:
     # values of the wrong kind, missing keys and tables
     ("fps = 500.0", 'fps = "fast"', "fps",
      r"session\.fps must be a positive number \(got 'fast'\)"),
-    ("[track]\norigin_m = [0.0, 0.0, 0.0]\nyaw_deg = 0.0\n", "", "# a two",
+    ("[track]\norigin_m = [0.0, 0.0, 0.0]\nyaw_deg = 0.0\ngap_depth_m = 0.035\n", "", "# a two",
      r"missing table \[track\]"),  # an absent table: the document's first line
     ("yaw_deg = 0.0", 'yaw_deg = "north"', "yaw_deg", r"track\.yaw_deg must be a number"),
     ("origin_m = [0.0, 0.0, 0.0]", "origin_m = [0.0, 0.0]", "origin_m", r"track\.origin_m"),
@@ -108,6 +111,9 @@ def _write(folder: Path, text: str, name: str = "session.toml") -> Path:
     ("mass_kg = 0.0025\n", "", "[body]", r"missing key body\.mass_kg"),
     ("head_m = [0.025, 0.0, 0.0]", "head_m = [0.025, 0.0, 0.0]\ninertia_kg_m2 = -1",
      "inertia", r"body\.inertia_kg_m2 must be a positive number"),
+    # contact tests need a shape: no silent CoM-and-head stand-in
+    ("width_m = 0.023\nheight_m = 0.007\n", "", "[body]", r"the body has no shape"),
+    ("height_m = 0.007", "height_m = 0", "height_m", r"body\.height_m must be a positive"),
 ])
 def test_config_errors_give_file_line_and_key(tmp_path, old, new, line_of, match):
     assert old in CONFIG
@@ -133,6 +139,16 @@ def test_errors_in_later_tables_of_an_array_name_their_own_block(tmp_path):
     text = CONFIG + "\n[classify]\nfloor_tol_m = 0.01\n"
     with pytest.raises(ConfigError, match=r"unknown classify option classify\.floor_tol_m"):
         load_config(_write(tmp_path, text))
+
+
+def test_a_gap_length_needs_the_gap_depth(tmp_path):
+    text = CONFIG.replace("gap_depth_m = 0.035\n", "") + TRIALS.replace('"abc"', "0.05")
+    path = _write(tmp_path, text)
+    with pytest.raises(ConfigError, match=r"track\.gap_depth_m is missing") as info:
+        load_config(path)
+    assert info.value.line == _line(text, "[track]")
+    # without a gap length, no depth is needed
+    assert load_config(_write(tmp_path, CONFIG.replace("gap_depth_m = 0.035\n", "")))
 
 
 def test_malformed_trial_values_are_kept_per_trial(tmp_path):

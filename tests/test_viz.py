@@ -254,11 +254,17 @@ def test_finite_difference_kinematics():
     t = np.arange(5) / 100.0
     body = pd.DataFrame({"frame": np.arange(5), "time_s": t, "com_x_m": 0.5 * t,
                          "com_y_m": 0.0 * t, "com_z_m": 3.0 * t, "pitch_deg": 10.0 * t,
-                         "head_z_m": t})
+                         "yaw_deg": 0.0 * t, "roll_deg": 0.0 * t, "head_z_m": t})
     kin = finite_difference_kinematics(body)
     np.testing.assert_allclose(kin.speed_m_s, 0.5)
     np.testing.assert_allclose(kin.pitch_rate_deg_s, 10.0)
     np.testing.assert_allclose(kin.head_z_m, t)
+    # pitching down through -90 deg, as the Euler angles of the body table show it
+    body["pitch_deg"] = [-80.0, -85.0, -90.0, -85.0, -80.0]
+    body["yaw_deg"] = body["roll_deg"] = [0.0, 0.0, 0.0, 180.0, 180.0]
+    kin = finite_difference_kinematics(body)
+    np.testing.assert_allclose(kin.pitch_deg, [-80, -85, -90, -95, -100], atol=1e-9)
+    np.testing.assert_allclose(kin.pitch_rate_deg_s, -500.0, atol=1e-6)
 
 
 def test_session_recording_colours_by_outcome(trial, tmp_path):

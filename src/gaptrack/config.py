@@ -311,8 +311,14 @@ def _parse(data: Mapping, src: _Source) -> PipelineConfig:
         if not _is_number(value):
             raise src.error(f"classify.{key} must be a number (got {value!r})",
                             f"classify.{key}")
+    trials = _trials(data, src)
+    if not math.isfinite(placement.gap_depth_m) and any(
+            math.isfinite(t.gap_length_m) for t in trials):
+        raise src.error("track.gap_depth_m is missing: trials with a gap length need the "
+                        "gap's depth for the floor-contact test", "track.gap_depth_m",
+                        hint="give the depth of the gap in metres, e.g. gap_depth_m = 0.035")
     return PipelineConfig(src.path, fps, tuple(cameras), placement, body, dict(offsets),
-                          codebook, min_side, _trials(data, src),
+                          codebook, min_side, trials,
                           _table(data, "calibration", src, required=False), classify)
 
 

@@ -3,9 +3,14 @@
 The body frame (docs/conventions.md) has its origin at the centre of mass, x forward, y
 left, z up. Each tag is placed by its centre and orientation in that frame. The head is
 either an offset in the body frame or the anterior-most point (largest x) of a point
-cloud of the body's shape (the paper takes the robot's from a CAD model of its shell);
-the same cloud, when given, tells what part of the body is lowest (for touching the gap
-floor).
+cloud of the body's shape (the paper takes the robot's from a CAD model of its shell).
+
+Every body has a shape, since the trial's outcome and rejections test contact (the gap
+floor, the side walls, the body sunk below the surface) with its lowest, highest and
+outermost points: a point cloud (``shape_points``), a box centred on the CoM (``box_m``)
+or an ellipsoid centred on the CoM with the body's length, ``width_m`` and ``height_m``
+as axes. Without one, the CoM and head alone sit at mid-height and a body lying on the
+gap floor would never touch it, so a config without a shape is an error.
 
 In a pipeline TOML (``[body]`` table)::
 
@@ -14,7 +19,8 @@ In a pipeline TOML (``[body]`` table)::
     hip_height_m = 0.005
     mass_kg = 0.0025
     head_m = [0.025, 0.0, 0.0]        # or: shape_points = "robot-shell.csv" (x,y,z, m)
-    box_m = [0.05, 0.023, 0.007]      # optional shape: a box centred on the CoM
+    width_m = 0.023                   # shape: an ellipsoid length x width x height,
+    height_m = 0.007                  # or box_m = [0.05, 0.023, 0.007], or shape_points
     [[body.tags]]
     id = 2615
     size_m = 0.016
@@ -40,13 +46,22 @@ from gaptrack.template.model import TemplateBody
 
 @dataclass(frozen=True)
 class RigidBody:
-    """A body: its tags, head point, optional shape cloud and template parameters."""
+    """A body: its tags, head point, shape and template parameters.
+
+    The shape is a point cloud ``shape`` (P, 3) in the body frame, or, with ``shape``
+    None, an ellipsoid centred on the CoM with semi-axes ``ellipsoid_m`` (3,).
+    """
 
     name: str
     tags: tuple[TagPlacement, ...]
     head: NDArray[np.float64]
     template: TemplateBody
     shape: NDArray[np.float64] | None = None
+    ellipsoid_m: NDArray[np.float64] | None = None
+
+    def __post_init__(self) -> None:
+        if (self.shape is None) == (self.ellipsoid_m is None):
+            raise ConfigError("a body needs exactly one shape: a point cloud or an ellipsoid")
 
     @property
     def tag_ids(self) -> list[int]:
@@ -58,11 +73,27 @@ class RigidBody:
                 return t
         raise ConfigError(f"body {self.name!r} carries no tag {tag_id}")
 
-    def lowest_points(self) -> NDArray[np.float64]:
-        """Points that can touch the ground: the shape cloud, else the CoM and head."""
+    def extent(self, R: NDArray, com: NDArray) -> tuple[NDArray, NDArray]:
+        """Lowest and highest world coordinates of the body's shape in each frame.
+
+        Parameters
+        ----------
+        R : ndarray, shape (F, 3, 3)
+            Body-to-world rotations.
+        com : ndarray, shape (F, 3)
+            CoM positions; a NaN frame gives NaN.
+
+        Returns
+        -------
+        low, high : ndarray, shape (F, 3)
+            Per world axis, the smallest and largest coordinate of any point of the shape
+            (exact for the ellipsoid: its support along each axis).
+        """
         if self.shape is not None:
-            return self.shape
-        return np.vstack([np.zeros(3), self.head])
+            points = com[:, None, :] + np.einsum("fij,pj->fpi", R, self.shape)
+            return points.min(axis=1), points.max(axis=1)
+        half = np.sqrt(np.einsum("fij,j->fi", R**2, self.ellipsoid_m**2))
+        return com - half, com + half
 
 
 def _vector(table: Mapping, key: str, where: str, path, default=None) -> NDArray[np.float64]:
@@ -136,6 +167,15 @@ def load_body(table: Mapping, *, path: str | Path | None = None,
         half = _vector(table, "box_m", where, path) / 2
         shape = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1)
                           for sz in (-1, 1)]) * half
+    ellipsoid = None
+    if shape is None:
+        if "width_m" not in table or "height_m" not in table:
+            raise ConfigError(
+                "the body has no shape, which the trial's contact tests (gap floor, side "
+                "walls) need: give body.width_m and body.height_m (an ellipsoid around the "
+                "CoM), body.box_m or body.shape_points", path=path, key="body.width_m")
+        ellipsoid = np.array([length, _number(table, "width_m", where, path),
+                              _number(table, "height_m", where, path)]) / 2
     if "head_m" in table:
         head = _vector(table, "head_m", where, path)
     elif shape is not None:
@@ -143,4 +183,5 @@ def load_body(table: Mapping, *, path: str | Path | None = None,
     else:
         raise ConfigError("give body.head_m or body.shape_points (for the head)", path=path,
                           key="body.head_m")
-    return RigidBody(str(table.get("name", "body")), tuple(tags), head, template, shape)
+    return RigidBody(str(table.get("name", "body")), tuple(tags), head, template, shape,
+                     ellipsoid)

@@ -40,6 +40,7 @@ from gaptrack.geometry.camera import Camera
 from gaptrack.geometry.rotations import euler_to_matrix
 from gaptrack.io.atomic import atomic_path
 from gaptrack.io.media import probe
+from gaptrack.kinematics.series import continuous_attitude
 
 APPLICATION_ID = "gaptrack"
 HALF_PIXEL = 0.5  # gaptrack pixel centres (integers) -> rerun pixel centres (+0.5)
@@ -128,8 +129,7 @@ def body_rotations(body: pd.DataFrame) -> NDArray[np.float64]:
 def body_extent(config: PipelineConfig) -> NDArray[np.float64]:
     """Half-sizes and centre of the box drawn for the body, in the body frame.
 
-    The shape cloud's bounding box when the body has one, else the body length with the
-    proportions of a cockroach (width 0.45, thickness 0.14 body lengths).
+    The shape cloud's bounding box when the body has one, else its ellipsoid's.
 
     Returns
     -------
@@ -140,8 +140,7 @@ def body_extent(config: PipelineConfig) -> NDArray[np.float64]:
     if shape is not None:
         lo, hi = shape.min(axis=0), shape.max(axis=0)
         return np.stack([(hi - lo) / 2, (hi + lo) / 2])
-    b = config.body.template.length_m
-    return np.array([[b / 2, 0.225 * b, 0.07 * b], [0.0, 0.0, 0.0]])
+    return np.stack([config.body.ellipsoid_m, np.zeros(3)])
 
 
 def _strips_closed(corners: NDArray) -> NDArray:
@@ -342,14 +341,17 @@ def finite_difference_kinematics(body: pd.DataFrame) -> pd.DataFrame:
     """
     t = body.time_s.to_numpy(float)
     out = pd.DataFrame({"frame": body.frame.to_numpy(np.int64), "time_s": t})
+    # pitch continuous through +-90 deg (gaptrack.kinematics.series), as in the kinematics
+    pitch_deg = np.degrees(continuous_attitude(*np.radians(
+        body[["yaw_deg", "pitch_deg", "roll_deg"]].to_numpy(float).T))[1])
     if len(body) < 2:
         out["speed_m_s"] = np.nan
         out["pitch_rate_deg_s"] = np.nan
     else:
         com = body[["com_x_m", "com_y_m"]].to_numpy(float)
         out["speed_m_s"] = np.linalg.norm(np.gradient(com, t, axis=0), axis=1)
-        out["pitch_rate_deg_s"] = np.gradient(body.pitch_deg.to_numpy(float), t)
-    out["pitch_deg"] = body.pitch_deg.to_numpy(float)
+        out["pitch_rate_deg_s"] = np.gradient(pitch_deg, t)
+    out["pitch_deg"] = pitch_deg
     out["head_z_m"] = body.head_z_m.to_numpy(float)
     return out
 
