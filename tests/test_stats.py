@@ -89,6 +89,10 @@ def _write_session(folder, trials: pd.DataFrame) -> None:
         full[name] = False
     full["outcome"] = np.where(full.traversed, "traversed", "fell")
     full["encounter_frame"] = 10
+    full["decision_frame"] = 30
+    for name in TRIAL.names:
+        if name.startswith("n_"):
+            full[name] = 0
     for row in full.itertuples(index=False):
         sub = folder / row.trial
         write_table(pd.DataFrame([row._asdict()]).astype({"trial": "string"}),

@@ -427,6 +427,7 @@ def reconstruct(
     from gaptrack.calibration import read_calibration
     from gaptrack.config import load_config
     from gaptrack.io.atomic import check_writable
+    from gaptrack.kinematics.classify import gap_length_warning
     from gaptrack.reconstruct.run import reconstruct_trial
     from gaptrack.session import reconstruct_session, write_trial
 
@@ -467,7 +468,9 @@ def reconstruct(
     with bar:
         result = reconstruct_trial(videos, cameras, cfg, jobs=jobs, progress=update,
                                    gap_length_m=gap_length_m, trial_name=output.name)
-    for warning in result.warnings:
+    gap_warning = gap_length_warning(gap_length_m, cfg.body.template.length_m) if (
+        gap_length_m is not None) else ""
+    for warning in [*result.warnings, *([gap_warning] if gap_warning else [])]:
         typer.secho(f"warning: {warning}", err=True, fg=typer.colors.YELLOW)
     write_trial(result, output, force=force)
     if recording:

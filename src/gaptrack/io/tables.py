@@ -217,10 +217,17 @@ gamma0_deg float64 deg | initial roll
 froude float64 - | Froude number v0 / sqrt(g z_hip)
 heading_minus_yaw_deg float64 deg | velocity heading minus body yaw before the encounter
 up_to_forward float64 - | upward-to-forward CoM speed ratio before the encounter
-head_bridged bool - | head reached the far edge before falling below the surface
-traversed bool - | CoM reached the far side without touching the gap floor
+head_bridged bool - | head reached the far edge before falling below the surface (measured frames)
+traversed bool - | outcome is traversed
 grip_failure bool - | head bridged but the body fell
-outcome string - | traversed or fell
+outcome string - | traversed, fell or undecided (the footage does not show it: rejected)
+decision_frame int64 - | first measured frame showing the outcome (-1: undecided)
+n_single_camera_ic int64 - | single-camera frames in the initial-condition window
+n_high_rms_ic int64 - | frames left out for reprojection RMS in the initial-condition window
+n_untracked_ic int64 - | untracked or left-out frames in the initial-condition window
+n_single_camera_outcome int64 - | single-camera frames from the encounter to the decision
+n_high_rms_outcome int64 - | frames left out for RMS from the encounter to the decision
+n_untracked_outcome int64 - | untracked or left-out frames from the encounter to the decision
 max_reach_m float64 m | head reach past the near edge before it fell below the surface
 max_reach_bl float64 BL | max_reach_m in body lengths
 template_d_m float64 m | template's maximal traversable gap length for the same start

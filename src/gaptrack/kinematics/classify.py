@@ -1,26 +1,47 @@
 """Trial outcome (paper section 2.5) and rejection, plus the template's prediction.
 
 Geometry (track frame): near edge at ``x = 0``, far edge at ``x = L`` (none for a cliff),
-surfaces at ``z = 0``, gap floor at ``z = -D``.
+surfaces at ``z = 0``, gap floor at ``z = -D``. The body's shape (its point cloud, box or
+ellipsoid: :class:`gaptrack.body.RigidBody`) gives its lowest, highest and outermost
+points in each frame.
+
+Which frames count. A frame whose body pose has a reprojection RMS above
+``max_reproj_rms_px`` is left out (as if untracked); a frame whose pose rests on one
+camera (PnP) is *single-camera*. Only *measured* frames, tracked by two or more cameras
+within the RMS limit, are evidence for an outcome. Both kinds are counted in the trial
+table, in the initial-condition window (the 4 frames before the encounter and the
+``omega0`` frames) and in the outcome window (from the encounter to the decision).
+
+An outcome is decided by the first measured frame after the encounter that shows one:
+
+* **traversed**: the CoM is past the far edge and supported by the far surface
+  (``com_x >= L`` and ``com_z >= 0``);
+* **fell**: a point of the body's shape touches the gap floor
+  (``z <= -D + floor_tolerance_m``), or the whole body is below the surface over the gap
+  (its highest point ``z < 0`` with ``0 <= com_x <= L``): no support is left. On a cliff
+  the head falling below the surface (``head_z < 0``) decides it.
+
+With neither, ``outcome = undecided``: the footage does not show the outcome (the
+recording ended, or the tag was lost, before it). Such a trial is rejected, never
+counted as a fall.
 
 * **head bridged**: the head reaches the far edge (``head_x >= L``) before it falls below
-  surface level (``head_z < 0`` after the encounter).
-* **traversed**: the CoM reaches the far side (``com_x >= L``) and the body never touched
-  the gap floor.
-* **fell**: any point of the body's shape (its point cloud or box; else CoM and head)
-  touches the gap floor (``z <= -D + floor_tolerance_m``), or the trial ends with the CoM
-  over the gap below the surface, or the CoM never reaches the far side.
+  surface level (``head_z < 0``), judged on measured frames.
 * **grip failure**: head bridged, yet fell.
 * **maximal reach** ``max_reach_m``: how far beyond the near edge the head got before it
   fell below surface level (the maximal traversable gap length ``d`` on a cliff); NaN when
-  it bridged.
+  it bridged or when it never fell.
 
-Rejections (``status = "rejected"`` with the reason), before the encounter unless said:
-hit the side wall (a body point within ``wall_margin_m`` of a side wall), turned back
-(the CoM moved back more than ``turn_back_bl`` body lengths from its furthest point),
+Rejections (``status = "rejected"`` with the reason), checked in this order: hit the side
+wall (before the encounter, a body point within ``wall_margin_m`` of a side wall), turned
+back (the CoM moved back more than ``turn_back_bl`` body lengths from its furthest point),
 stopped (mean speed below ``min_speed_m_s`` over the 20 frames before the encounter, or
 no encounter), left the view or lost the tag (a run of more than ``max_missing_frames``
-untracked frames from 10 frames before the encounter until the outcome is decided).
+unmeasured frames from 10 frames before the encounter until the decision), initial
+conditions on single-camera poses (more than ``max_single_camera_frames`` of them in the
+initial-condition window), head hidden (a run of more than ``max_hidden_frames`` frames
+between the encounter and the decision in which the head was not measured: a dip below
+the surface could hide in it), and the outcome undecided.
 """
 
 from __future__ import annotations
@@ -29,12 +50,22 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 import pandas as pd
+from numpy.typing import NDArray
 
 from gaptrack.body.model import RigidBody
+from gaptrack.errors import ConfigError
 from gaptrack.geometry.rotations import euler_to_matrix
 from gaptrack.io.tables import TRIAL
-from gaptrack.kinematics.series import initial_conditions, raw_series
+from gaptrack.kinematics.series import WINDOW, initial_conditions, raw_series
 from gaptrack.template.model import max_gap
+
+RULES = "classify-2"
+"""Version of the rules below, part of the session cache key of the trial table."""
+UNDECIDED = "undecided"
+_PRE_ENCOUNTER = 10  # frames before the encounter in the lost-tag window
+_LOW_BL, _HIGH_BL = 0.05, 5.0  # plausible gap lengths, in body lengths
+_POSE_COLUMNS = ("com_x_m", "com_y_m", "com_z_m", "head_x_m", "head_y_m", "head_z_m",
+                 "yaw_deg", "pitch_deg", "roll_deg")
 
 
 @dataclass(frozen=True)
@@ -42,15 +73,16 @@ class ClassifyOptions:
     """Thresholds of the classification (config table ``[classify]``)."""
 
     floor_tolerance_m: float = 0.002
-    wall_margin_m: float = 0.0
+    wall_margin_m: float = 0.002
     turn_back_bl: float = 0.25
     min_speed_m_s: float = 0.05
     max_missing_frames: int = 10
+    max_reproj_rms_px: float = 1.0
+    max_single_camera_frames: int = 0
+    max_hidden_frames: int = 2
 
     @classmethod
     def from_table(cls, table: dict | None) -> ClassifyOptions:
-        from gaptrack.errors import ConfigError
-
         table = table or {}
         unknown = set(table) - set(asdict(cls()))
         if unknown:
@@ -58,38 +90,71 @@ class ClassifyOptions:
         return cls(**table)
 
 
-def _longest_nan_run(mask: np.ndarray) -> int:
-    best = run = 0
-    for missing in mask:
-        run = run + 1 if missing else 0
-        best = max(best, run)
-    return best
+def gap_length_warning(gap_length_m: float, body_length_m: float) -> str:
+    """A warning when a gap length is implausible for the body (typed in body lengths or
+    centimetres instead of metres?), else ``""``."""
+    if not np.isfinite(gap_length_m):
+        return ""
+    bl = gap_length_m / body_length_m
+    if _LOW_BL <= bl <= _HIGH_BL:
+        return ""
+    return (f"gap_length_m = {gap_length_m:g} is {bl:.3g} body lengths, outside "
+            f"{_LOW_BL:g}-{_HIGH_BL:g}: gap lengths are in metres (not body lengths or cm)")
 
 
-def _body_points(body: pd.DataFrame, model: RigidBody) -> np.ndarray:
-    """World positions (frames, points, 3) of the body's shape points."""
-    R = euler_to_matrix(*np.radians(body[["yaw_deg", "pitch_deg", "roll_deg"]]
-                                    .to_numpy(dtype=float).T))
-    com = body[["com_x_m", "com_y_m", "com_z_m"]].to_numpy(dtype=float)
-    return com[:, None, :] + np.einsum("fij,pj->fpi", R, model.lowest_points())
+def _longest_run(mask: NDArray[np.bool_]) -> int:
+    """Length of the longest run of True in ``mask``."""
+    padded = np.r_[False, mask, False].astype(np.int8)
+    edges = np.flatnonzero(np.diff(padded))
+    return int((edges[1::2] - edges[::2]).max(initial=0))
+
+
+def _first(mask: NDArray[np.bool_], start: int) -> int | None:
+    """First index >= ``start`` where ``mask`` holds, or None."""
+    hits = np.flatnonzero(mask[start:])
+    return int(start + hits[0]) if hits.size else None
+
+
+def _column(body: pd.DataFrame, name: str, default: object) -> NDArray:
+    return body[name].to_numpy() if name in body else np.full(len(body), default)
 
 
 def classify_trial(body: pd.DataFrame, *, trial: str, fps: float, model: RigidBody,
                    gap_length_m: float, gap_depth_m: float, track_width_m: float,
                    options: ClassifyOptions | None = None,
                    individual: str = "") -> pd.DataFrame:
-    """The one-row ``trial`` table of a reconstructed trial (see the module docstring)."""
+    """The one-row ``trial`` table of a reconstructed trial (see the module docstring).
+
+    ``body`` is a ``body`` table; its ``reproj_rms_px`` and ``single_camera`` columns,
+    where present, tell which frames are measured. Raises ConfigError for a finite gap
+    without a positive finite ``gap_depth_m`` (the floor test needs it).
+    """
     opts = options or ClassifyOptions()
+    finite_gap = bool(np.isfinite(gap_length_m))
+    if finite_gap and not (np.isfinite(gap_depth_m) and gap_depth_m > 0):
+        raise ConfigError(f"a gap of length {gap_length_m:g} m needs its depth: set "
+                          "track.gap_depth_m (m) for the floor-contact test")
     b = model.template.length_m
     row = {"trial": trial, "individual": individual or model.name, "status": "ok",
-           "reason": "", "gap_length_m": gap_length_m}
-    ic = initial_conditions(body, fps, model.template.hip_height_m)
+           "reason": "", "gap_length_m": gap_length_m, "outcome": UNDECIDED}
+    rms = _column(body, "reproj_rms_px", np.nan).astype(float)
+    high_rms = rms > opts.max_reproj_rms_px
+    body_in, body = body, body.copy()
+    body.loc[high_rms, list(_POSE_COLUMNS)] = np.nan
     raw = raw_series(body, fps)
-    missing = ~np.isfinite(raw["com_x"])
+    tracked = np.isfinite(raw["com_x"]) & np.isfinite(raw["pitch"])
+    single = _column(body, "single_camera", False).astype(bool) & tracked
+    measured = tracked & ~single
+    ic = initial_conditions(body, fps, model.template.hip_height_m)
     if ic is None:
         seen = np.isfinite(raw["head_x"])
         reason = ("left the cameras' view or lost the tag" if not seen.any() or
                   np.nanmax(raw["head_x"]) > -0.05 * b else "stopped before the gap")
+        with np.errstate(invalid="ignore"):
+            k_e = _first(body_in["head_x_m"].to_numpy(float) >= 0.0, 0)
+        if k_e is not None and high_rms[max(k_e - WINDOW, 0):k_e + 1].any():
+            reason = (f"reprojection RMS above {opts.max_reproj_rms_px:g} px in the frames "
+                      "before the encounter")
         return _finish(row | {"status": "rejected", "reason": reason})
     k_e = ic.encounter_frame
     row.update({"encounter_frame": k_e, "t_encounter_s": ic.t_encounter_s,
@@ -99,55 +164,86 @@ def classify_trial(body: pd.DataFrame, *, trial: str, fps: float, model: RigidBo
                 "froude": ic.froude,
                 "heading_minus_yaw_deg": np.degrees(ic.heading_minus_yaw),
                 "up_to_forward": ic.up_to_forward})
-    points = _body_points(body, model)
-    before = slice(0, k_e)
-    lateral = np.nanmax(np.abs(points[before, :, 1]), initial=0.0)
-    com_x = raw["com_x"]
-    furthest = np.fmax.accumulate(np.nan_to_num(com_x[before], nan=-np.inf))
-    went_back = np.nanmax(furthest - com_x[before], initial=0.0)
-    recent = raw["speed"][max(k_e - 20, 0):k_e]
-    # outcome
+    R = euler_to_matrix(raw["yaw"], raw["pitch"], raw["roll"])
+    com = np.column_stack([raw["com_x"], body["com_y_m"].to_numpy(float), raw["com_z"]])
+    low, high = model.extent(R, com)
+    n = len(com)
+    after = np.arange(n) >= k_e
+    com_x, com_z = raw["com_x"], raw["com_z"]
     head_x, head_z = raw["head_x"], raw["head_z"]
-    after = np.arange(len(head_x)) >= k_e
-    below = np.flatnonzero(after & (np.nan_to_num(head_z, nan=np.inf) < 0.0))
-    k_fall = int(below[0]) if below.size else None
-    finite_gap = np.isfinite(gap_length_m)
-    reach = np.flatnonzero(after & (np.nan_to_num(head_x, nan=-np.inf) >= gap_length_m)) \
-        if finite_gap else np.array([], dtype=int)
-    k_reach = int(reach[0]) if reach.size else None
+    # the head: bridged or fallen below the surface, on measured frames
+    fell_head = measured & (head_z < 0.0)
+    reached = measured & (head_x >= gap_length_m) if finite_gap else np.zeros(n, bool)
+    k_fall, k_reach = _first(fell_head, k_e), _first(reached, k_e)
     bridged = k_reach is not None and (k_fall is None or k_reach < k_fall)
-    floor_hit = np.nanmin(points[k_e:, :, 2], initial=np.inf) <= -gap_depth_m + \
-        opts.floor_tolerance_m
-    crossed = finite_gap and bool(np.any(np.nan_to_num(com_x, nan=-np.inf) >= gap_length_m))
-    last = np.flatnonzero(~missing)[-1]
-    in_gap_at_end = 0 < com_x[last] < (gap_length_m if finite_gap else np.inf) and \
-        raw["com_z"][last] < 0
-    traversed = crossed and not floor_hit and not in_gap_at_end
+    # the body: traversed or fell, whichever a measured frame shows first
+    with np.errstate(invalid="ignore"):
+        over_gap = (com_x >= 0.0) & (com_x <= gap_length_m)
+        on_floor = low[:, 2] <= -gap_depth_m + opts.floor_tolerance_m
+        events = {"fell": measured & (on_floor | ((high[:, 2] < 0.0) & over_gap)),
+                  "traversed": measured & (com_x >= gap_length_m) & (com_z >= 0.0)}
+    if not finite_gap:
+        events = {"fell": events["fell"] | fell_head}
+    firsts = {name: _first(mask, k_e) for name, mask in events.items()}
+    firsts = {name: k for name, k in firsts.items() if k is not None}
+    outcome, k_dec = min(firsts.items(), key=lambda item: item[1]) if firsts else (None, None)
     max_reach = np.nan
     if not bridged and k_fall is not None:
         x0, x1, z0, z1 = head_x[k_fall - 1], head_x[k_fall], head_z[k_fall - 1], head_z[k_fall]
         max_reach = float(x0 + (x1 - x0) * z0 / (z0 - z1)) if np.isfinite(z0) else float(x1)
-    decided = k_reach if bridged else (k_fall if k_fall is not None else len(head_x) - 1)
-    window = missing[max(k_e - 10, 0): (decided or k_e) + 1]
+    end = n - 1 if k_dec is None else k_dec
+    head_decided = min(k for k in (k_fall, k_reach, end) if k is not None)
+    ic_window = np.zeros(n, bool)
+    ic_window[k_e - WINDOW:k_e] = True
+    with np.errstate(invalid="ignore"):
+        k_c = _first(com_x >= 0.0, k_e)
+    ic_window[k_e:max(n if k_c is None else k_c, k_e + 1)] = True  # the omega0 frames
+    outcome_window = after & (np.arange(n) <= end)
     d = float(max_gap(model.template, ic.v0, ic.beta0, ic.omega0 if np.isfinite(ic.omega0)
                       else 0.0, ic.theta0)) if ic.v0 > 0 else float("nan")
-    row.update({"head_bridged": bool(bridged), "traversed": bool(traversed),
-                "grip_failure": bool(bridged and not traversed),
-                "outcome": "traversed" if traversed else "fell",
+    decided = outcome is not None
+    row.update({"head_bridged": bool(decided and bridged),
+                "traversed": outcome == "traversed",
+                "grip_failure": bool(bridged and outcome == "fell"),
+                "outcome": outcome or UNDECIDED, "decision_frame": -1 if k_dec is None else k_dec,
                 "max_reach_m": max_reach, "max_reach_bl": max_reach / b,
                 "template_d_m": d, "template_d_bl": d / b,
-                "template_traversed": bool(d > gap_length_m) if finite_gap else False})
+                "template_traversed": bool(d > gap_length_m) if finite_gap else False,
+                "n_single_camera_ic": int((single & ic_window).sum()),
+                "n_high_rms_ic": int((high_rms & ic_window).sum()),
+                "n_untracked_ic": int((~tracked & ic_window).sum()),
+                "n_single_camera_outcome": int((single & outcome_window).sum()),
+                "n_high_rms_outcome": int((high_rms & outcome_window).sum()),
+                "n_untracked_outcome": int((~tracked & outcome_window).sum())})
+    before = slice(0, k_e)
+    lateral = np.nanmax(np.maximum(high[before, 1], -low[before, 1]), initial=0.0)
+    furthest = np.fmax.accumulate(np.nan_to_num(com_x[before], nan=-np.inf))
+    went_back = np.nanmax(furthest - com_x[before], initial=0.0)
+    recent = raw["speed"][max(k_e - 20, 0):k_e]
+    lost = _longest_run(~measured[max(k_e - _PRE_ENCOUNTER, 0):end + 1])
+    hidden = _longest_run(~(measured & np.isfinite(head_x) & np.isfinite(head_z))
+                          [k_e:head_decided + 1])
     if lateral >= track_width_m / 2 - opts.wall_margin_m:
-        row.update(status="rejected", reason="hit the side wall")
+        reason = "hit the side wall"
     elif went_back > opts.turn_back_bl * b:
-        row.update(status="rejected", reason="turned back")
+        reason = "turned back"
     elif recent.size == 0 or np.nanmean(recent) < opts.min_speed_m_s:
-        row.update(status="rejected", reason="stopped before the gap")
-    elif _longest_nan_run(window) > opts.max_missing_frames:
-        row.update(status="rejected", reason="left the cameras' view or lost the tag")
-    elif not finite_gap and k_fall is None:
-        row.update(status="rejected", reason="the head never fell below the surface on the "
-                                             "cliff (trial too short?)")
+        reason = "stopped before the gap"
+    elif lost > opts.max_missing_frames:
+        reason = "left the cameras' view or lost the tag"
+    elif row["n_single_camera_ic"] > opts.max_single_camera_frames:
+        reason = (f"initial conditions rest on single-camera poses "
+                  f"({row['n_single_camera_ic']} frames)")
+    elif hidden > opts.max_hidden_frames:
+        reason = (f"the head was not measured for {hidden} frames between the encounter "
+                  "and the outcome")
+    elif not decided:
+        reason = ("recording ended before the outcome" if measured[-1] else
+                  "the tag was lost before the outcome")
+    else:
+        reason = ""
+    if reason:
+        row.update(status="rejected", reason=reason)
     return _finish(row)
 
 
@@ -155,7 +251,11 @@ def _finish(row: dict) -> pd.DataFrame:
     df = pd.DataFrame([row]).reindex(columns=TRIAL.names)
     for col in ("head_bridged", "traversed", "grip_failure", "template_traversed"):
         df[col] = df[col].map(lambda v: v is True)
-    df["encounter_frame"] = df["encounter_frame"].fillna(-1).astype("int64")
+    for col in ("encounter_frame", "decision_frame"):
+        df[col] = df[col].fillna(-1).astype("int64")
+    for col in TRIAL.names:
+        if col.startswith("n_"):
+            df[col] = df[col].fillna(0).astype("int64")
     for col in ("trial", "individual", "status", "reason", "outcome"):
         df[col] = df[col].astype("string").fillna("")
     return df

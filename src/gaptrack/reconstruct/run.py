@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from gaptrack.config import PipelineConfig
-from gaptrack.errors import InputError
+from gaptrack.errors import ConfigError, InputError
 from gaptrack.geometry.camera import Camera
 from gaptrack.geometry.rotations import matrix_to_euler
 from gaptrack.io.media import probe, probe_all
@@ -40,6 +40,9 @@ from gaptrack.tags.codebook import TAG_CORNERS
 from gaptrack.tags.run import DetectOptions, camera_name, detect_files
 
 Progress = Callable[[str, int, int], None]
+RULES = "poses-2"
+"""Version of the pose fitting's rules (robust multi-tag fit, mirror images), part of the
+session cache key of the poses and body tables."""
 
 MIRROR_WINDOW_S = 0.05
 """Unambiguous frames at most this far (25 frames at 500 frames/s) from a single-camera
@@ -451,6 +454,10 @@ def reconstruct_trial(videos: Sequence[str | Path], cameras: Sequence[Camera],
     With ``gap_length_m`` (``inf`` for a cliff) the kinematics and the trial's
     classification are computed too (:mod:`gaptrack.kinematics`).
     """
+    if gap_length_m is not None and np.isfinite(gap_length_m) and not (
+            config.track.gap_depth_m > 0):  # before the long work, not after it
+        raise ConfigError("track.gap_depth_m is missing: a gap length needs the gap's depth "
+                          "for the floor-contact test", path=config.path, key="track.gap_depth_m")
     by_camera, warnings = check_inputs([Path(v) for v in videos], cameras, config)
     detections = detect_trial(by_camera, config, jobs=jobs, progress=progress)
     poses, body, pose_warnings = estimate_poses(detections, by_camera, cameras, config)

@@ -46,6 +46,9 @@ from gaptrack.io.tables import (
     read_table,
     write_table,
 )
+from gaptrack.kinematics.classify import RULES as CLASSIFY_RULES
+from gaptrack.kinematics.classify import gap_length_warning
+from gaptrack.reconstruct.run import RULES as POSE_RULES
 from gaptrack.reconstruct.run import (
     PoseSolver,
     TrialResult,
@@ -249,14 +252,16 @@ class _TrialRun:
 
         detect_key = stage_key("detect", {c: file_digest(v) for c, v in by_camera.items()},
                                detection_options(config))
-        key = stage_key("poses", detect_key, file_digest(task.calibration), config.body,
+        key = stage_key("poses", POSE_RULES, detect_key, file_digest(task.calibration),
+                        config.body,
                         {"origin_m": config.track.origin, "yaw": config.track.yaw},
                         config.frame_offsets, config.fps)
         fit_poses = task.force or not self.manifest.up_to_date("poses", key)
         self.stage("detect", detect_key, lambda: self._detect(by_camera, cameras, fit_poses))
         self.stage("poses", key, lambda: self._poses(by_camera, cameras))
         if has_gap(trial):
-            key = stage_key("kinematics", key, trial.gap_length_m, config.classify,
+            key = stage_key("kinematics", CLASSIFY_RULES, key, trial.gap_length_m,
+                            config.classify,
                             config.body, config.track.width_m, config.track.gap_depth_m,
                             trial.name, trial.individual)
             self.stage("kinematics", key, self._kinematics)
@@ -300,7 +305,8 @@ class _TrialRun:
                                       individual=trial.individual)
         self.write("kinematics", kin)
         self.write("trial", table)
-        return []
+        warning = gap_length_warning(trial.gap_length_m, self.task.config.body.template.length_m)
+        return [warning] if warning else []
 
     def _recording(self, by_camera: Mapping[str, Path], cameras: Sequence[Camera]) -> list[str]:
         from gaptrack.viz import write_recording
