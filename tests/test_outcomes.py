@@ -145,6 +145,8 @@ def _fall_and_climb_out(preset) -> tuple[pd.DataFrame, float]:
 
 
 def test_the_shipped_animal_config_calls_a_fall_and_climb_out_fell():
+    """The fall is decided before the climb (for this animal in this gap, by the whole
+    body sinking below the surface; the shape's own test is the side-wall one below)."""
     config = load_config(PIPELINES / "animal.toml")
     trial, gap = _fall_and_climb_out(ANIMAL)
     row = classify_trial(trial, trial="t", fps=FPS, model=config.body, gap_length_m=gap,
@@ -255,29 +257,53 @@ def test_a_hidden_head_between_encounter_and_outcome_leaves_it_undecided():
     hidden = body.copy()
     cols = ["com_x_m", "com_y_m", "com_z_m", "head_x_m", "head_y_m", "head_z_m", "yaw_deg",
             "pitch_deg", "roll_deg"]
-    hidden.loc[k_reach - 8: k_reach - 1, cols] = np.nan
+    # hidden from the CoM passing the near edge (after the initial-condition window) until
+    # the head is past the far edge
+    k_c = int(np.argmax(body.com_x_m.to_numpy() >= 0))
+    hidden.loc[k_c + 1: k_reach + 2, cols] = np.nan
+    n_hidden = k_reach + 2 - k_c
+    assert 3 <= n_hidden <= 10  # fewer than the lost-tag limit
     row = _classify(ANIMAL, hidden, gap)
-    assert row.status == "rejected" and row.outcome == "traversed"
-    assert row.reason == "the head was not measured for 8 frames between the encounter and " \
-                         "the outcome"
+    assert row.status == "rejected" and row.n_untracked_ic == 0
+    assert row.reason == (f"the head was not measured for {n_hidden} frames between the "
+                          "encounter and the outcome")
     short = body.copy()
     short.loc[k_reach - 2: k_reach - 1, cols] = np.nan  # 2 frames (4 ms): within the limit
     assert _classify(ANIMAL, short, gap).status == "ok"
 
 
 def test_high_rms_frames_are_left_out_and_counted():
-    _, body, k_e = _steady()
+    gap = 0.8 * 0.8 * ANIMAL.body.length_m
+    motion, body, _ = _steady(gap=gap)
+    assert motion.head_bridged
+    k_c = int(np.argmax(body.com_x_m.to_numpy() >= 0))
+    # a misread frame over the gap shows the head below the surface
     misread = body.copy()
-    misread.loc[k_e + 2, ["reproj_rms_px", "pitch_deg"]] = (29.0, 21.0)  # a misread tag
-    row = _classify(ANIMAL, misread, 0.03)
+    misread.loc[k_c + 1, ["reproj_rms_px", "head_z_m"]] = (29.0, -0.01)
+    row = _classify(ANIMAL, misread, gap)
     assert row.n_high_rms_outcome == 1 and row.n_untracked_outcome == 1
-    clean = _classify(ANIMAL, body, 0.03)
-    assert row.omega0_deg_s == pytest.approx(clean.omega0_deg_s, abs=30)
-    assert row.outcome == clean.outcome
+    assert (row.status, row.outcome, row.head_bridged) == ("ok", "traversed", True)
+    used = _classify(ANIMAL, misread, gap, options=ClassifyOptions(max_reproj_rms_px=1e9))
+    assert not used.head_bridged  # what taking the frame at face value would report
+    # misread frames in the initial-condition window: counted, and past the limit rejected
+    k_e = int(np.argmax(body.head_x_m.to_numpy() >= 0))
+    omega = body.copy()
+    omega.loc[k_e + 1: k_e + 5: 2, "reproj_rms_px"] = 29.0
+    row = _classify(ANIMAL, omega, gap)
+    assert row.n_high_rms_ic == 3 and row.status == "rejected"
+    assert row.reason == "initial conditions: 3 frames untracked or left out for their " \
+                         "reprojection RMS"
     before = body.copy()
     before.loc[k_e - 2, "reproj_rms_px"] = 29.0
-    row = _classify(ANIMAL, before, 0.03)
+    row = _classify(ANIMAL, before, gap)
     assert row.status == "rejected" and "reprojection RMS" in row.reason
+
+
+def test_a_recording_that_starts_at_the_gap_is_rejected():
+    _, body, k_e = _steady()
+    assert _classify(ANIMAL, body.iloc[k_e - 25:].reset_index(drop=True), 0.03).status == "ok"
+    row = _classify(ANIMAL, body.iloc[k_e - 8:].reset_index(drop=True), 0.03)
+    assert row.reason == "recording starts too close to the gap (8 frames before the encounter)"
 
 
 @pytest.mark.parametrize(("gap", "warns"), [(0.03, False), (0.8, True), (4.0, True),

@@ -320,9 +320,9 @@ def test_bad_trials_are_reported_and_the_rest_run(studio, reference, tmp_path):
     reports = {r.trial: r for r in reconstruct_session(
         load_config(config_path), out, calibration=reference[0] / "calibration.parquet",
         jobs=1, recording=False)}
-    # the good trial ran to the end: its 16 frames end before the outcome
+    # the good trial ran to the end: its 16 frames are too few for an outcome
     assert (reports["extra"].status, reports["extra"].reason) == (
-        "rejected", "recording ended before the outcome")
+        "rejected", "recording starts too close to the gap (8 frames before the encounter)")
     assert any("topcam.mp4" in w for w in reports["extra"].warnings)
     assert reports["missing-camera"].status == "error"
     assert "lateral" in reports["missing-camera"].reason

@@ -465,12 +465,14 @@ def reconstruct(
     for name in names + (["recording.rrd"] if recording else []):
         check_writable(output / name, force=force)
     cameras = read_calibration(calibration)
+    gap_warning = "" if gap_length_m is None else gap_length_warning(
+        gap_length_m, cfg.body.template.length_m)
+    if gap_warning:  # before the long work
+        typer.secho(f"warning: {gap_warning}", err=True, fg=typer.colors.YELLOW)
     with bar:
         result = reconstruct_trial(videos, cameras, cfg, jobs=jobs, progress=update,
                                    gap_length_m=gap_length_m, trial_name=output.name)
-    gap_warning = gap_length_warning(gap_length_m, cfg.body.template.length_m) if (
-        gap_length_m is not None) else ""
-    for warning in [*result.warnings, *([gap_warning] if gap_warning else [])]:
+    for warning in result.warnings:
         typer.secho(f"warning: {warning}", err=True, fg=typer.colors.YELLOW)
     write_trial(result, output, force=force)
     if recording:

@@ -32,16 +32,20 @@ counted as a fall.
   fell below surface level (the maximal traversable gap length ``d`` on a cliff); NaN when
   it bridged or when it never fell.
 
-Rejections (``status = "rejected"`` with the reason), checked in this order: hit the side
-wall (before the encounter, a body point within ``wall_margin_m`` of a side wall), turned
-back (the CoM moved back more than ``turn_back_bl`` body lengths from its furthest point),
-stopped (mean speed below ``min_speed_m_s`` over the 20 frames before the encounter, or
-no encounter), left the view or lost the tag (a run of more than ``max_missing_frames``
+Rejections (``status = "rejected"`` with the reason), checked in this order: recording
+starts too close to the gap (fewer than ``min_approach_frames`` frames before the
+encounter, too few to judge the approach), hit the side wall (before the encounter, a
+body point within ``wall_margin_m`` of a side wall of the track), turned back (the CoM
+moved back more than ``turn_back_bl`` body lengths from its furthest point), stopped
+(mean speed below ``min_speed_m_s`` over the 20 frames before the encounter, or no
+encounter), left the view or lost the tag (a run of more than ``max_missing_frames``
 unmeasured frames from 10 frames before the encounter until the decision), initial
-conditions on single-camera poses (more than ``max_single_camera_frames`` of them in the
-initial-condition window), head hidden (a run of more than ``max_hidden_frames`` frames
-between the encounter and the decision in which the head was not measured: a dip below
-the surface could hide in it), and the outcome undecided.
+conditions on missing frames (more than ``max_missing_ic_frames`` untracked or left-out
+frames in the initial-condition window), initial conditions on single-camera poses (more
+than ``max_single_camera_frames`` of them there), head hidden (a run of more than
+``max_hidden_frames`` frames between the encounter and the decision in which the head
+was not measured: a dip below the surface could hide in it), and the outcome undecided.
+Limits are in frames (at 500 frames/s, 2 frames are 4 ms): set them for other rates.
 """
 
 from __future__ import annotations
@@ -80,6 +84,8 @@ class ClassifyOptions:
     max_reproj_rms_px: float = 1.0
     max_single_camera_frames: int = 0
     max_hidden_frames: int = 2
+    max_missing_ic_frames: int = 2
+    min_approach_frames: int = 20
 
     @classmethod
     def from_table(cls, table: dict | None) -> ClassifyOptions:
@@ -91,8 +97,14 @@ class ClassifyOptions:
 
 
 def gap_length_warning(gap_length_m: float, body_length_m: float) -> str:
-    """A warning when a gap length is implausible for the body (typed in body lengths or
-    centimetres instead of metres?), else ``""``."""
+    """Warn of a gap length implausible for the body.
+
+    Returns
+    -------
+    str
+        The warning when ``gap_length_m`` is outside 0.05-5 body lengths (typed in body
+        lengths or centimetres instead of metres?), else ``""``.
+    """
     if not np.isfinite(gap_length_m):
         return ""
     bl = gap_length_m / body_length_m
@@ -116,7 +128,11 @@ def _first(mask: NDArray[np.bool_], start: int) -> int | None:
 
 
 def _column(body: pd.DataFrame, name: str, default: object) -> NDArray:
-    return body[name].to_numpy() if name in body else np.full(len(body), default)
+    """Column ``name`` of ``body`` with missing values as ``default`` (all ``default``
+    when a hand-made table has no such column)."""
+    if name not in body:
+        return np.full(len(body), default)
+    return body[name].fillna(default).to_numpy()
 
 
 def classify_trial(body: pd.DataFrame, *, trial: str, fps: float, model: RigidBody,
@@ -137,7 +153,7 @@ def classify_trial(body: pd.DataFrame, *, trial: str, fps: float, model: RigidBo
     b = model.template.length_m
     row = {"trial": trial, "individual": individual or model.name, "status": "ok",
            "reason": "", "gap_length_m": gap_length_m, "outcome": UNDECIDED}
-    rms = _column(body, "reproj_rms_px", np.nan).astype(float)
+    rms = _column(body, "reproj_rms_px", 0.0).astype(float)
     high_rms = rms > opts.max_reproj_rms_px
     body_in, body = body, body.copy()
     body.loc[high_rms, list(_POSE_COLUMNS)] = np.nan
@@ -189,8 +205,13 @@ def classify_trial(body: pd.DataFrame, *, trial: str, fps: float, model: RigidBo
     outcome, k_dec = min(firsts.items(), key=lambda item: item[1]) if firsts else (None, None)
     max_reach = np.nan
     if not bridged and k_fall is not None:
-        x0, x1, z0, z1 = head_x[k_fall - 1], head_x[k_fall], head_z[k_fall - 1], head_z[k_fall]
-        max_reach = float(x0 + (x1 - x0) * z0 / (z0 - z1)) if np.isfinite(z0) else float(x1)
+        x1 = head_x[k_fall]
+        max_reach = float(x1)
+        before_fall = np.flatnonzero(measured[k_e - 1:k_fall] & np.isfinite(head_z[k_e - 1:k_fall]))
+        if before_fall.size:  # from the last measured frame above the surface
+            k0 = k_e - 1 + int(before_fall[-1])
+            x0, z0, z1 = head_x[k0], head_z[k0], head_z[k_fall]
+            max_reach = float(x0 + (x1 - x0) * z0 / (z0 - z1))
     end = n - 1 if k_dec is None else k_dec
     head_decided = min(k for k in (k_fall, k_reach, end) if k is not None)
     ic_window = np.zeros(n, bool)
@@ -199,8 +220,8 @@ def classify_trial(body: pd.DataFrame, *, trial: str, fps: float, model: RigidBo
         k_c = _first(com_x >= 0.0, k_e)
     ic_window[k_e:max(n if k_c is None else k_c, k_e + 1)] = True  # the omega0 frames
     outcome_window = after & (np.arange(n) <= end)
-    d = float(max_gap(model.template, ic.v0, ic.beta0, ic.omega0 if np.isfinite(ic.omega0)
-                      else 0.0, ic.theta0)) if ic.v0 > 0 else float("nan")
+    d = float(max_gap(model.template, ic.v0, ic.beta0, ic.omega0, ic.theta0)) if (
+        ic.v0 > 0 and np.isfinite(ic.omega0)) else float("nan")
     decided = outcome is not None
     row.update({"head_bridged": bool(decided and bridged),
                 "traversed": outcome == "traversed",
@@ -223,7 +244,11 @@ def classify_trial(body: pd.DataFrame, *, trial: str, fps: float, model: RigidBo
     lost = _longest_run(~measured[max(k_e - _PRE_ENCOUNTER, 0):end + 1])
     hidden = _longest_run(~(measured & np.isfinite(head_x) & np.isfinite(head_z))
                           [k_e:head_decided + 1])
-    if lateral >= track_width_m / 2 - opts.wall_margin_m:
+    n_missing_ic = row["n_untracked_ic"]
+    if k_e < opts.min_approach_frames:
+        reason = (f"recording starts too close to the gap ({k_e} frames before the "
+                  "encounter)")
+    elif lateral >= track_width_m / 2 - opts.wall_margin_m:
         reason = "hit the side wall"
     elif went_back > opts.turn_back_bl * b:
         reason = "turned back"
@@ -231,6 +256,9 @@ def classify_trial(body: pd.DataFrame, *, trial: str, fps: float, model: RigidBo
         reason = "stopped before the gap"
     elif lost > opts.max_missing_frames:
         reason = "left the cameras' view or lost the tag"
+    elif n_missing_ic > opts.max_missing_ic_frames:
+        reason = (f"initial conditions: {n_missing_ic} frames untracked or left out for "
+                  "their reprojection RMS")
     elif row["n_single_camera_ic"] > opts.max_single_camera_frames:
         reason = (f"initial conditions rest on single-camera poses "
                   f"({row['n_single_camera_ic']} frames)")
