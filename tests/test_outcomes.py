@@ -313,3 +313,14 @@ def test_implausible_gap_lengths_warn(gap, warns):
     assert bool(warning) == warns
     if warns:
         assert "metres" in warning
+
+
+@pytest.mark.parametrize(("n_frames", "outcome"), [(150, "undecided"), (260, "traversed")])
+def test_the_studio_truth_is_undecided_when_its_frames_end_before_the_outcome(n_frames,
+                                                                             outcome):
+    # the held-out robot trial: 150 frames end while the bridged body is still crossing
+    spec = TrialSpec(0.6 * ROBOT.body.length_m, 1.3, np.radians(10), n_frames=n_frames)
+    motion, body = _truth(ROBOT, spec)
+    assert motion.head_bridged and motion.outcome == outcome
+    row = _classify(ROBOT, body, spec.gap_length_m)
+    assert row.outcome == outcome

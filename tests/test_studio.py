@@ -87,7 +87,7 @@ def test_body_truth_is_consistent(session):
     t = body["time_s"].to_numpy()
     x_at = np.interp(trial.t_encounter_s, t, body["head_x_m"])
     assert abs(x_at) < 1e-3
-    assert trial.outcome in ("traversed", "fell")
+    assert trial.outcome == "undecided"  # its few frames end before any outcome shows
 
 
 def test_calibration_truth(session):

@@ -264,7 +264,7 @@ omega0_deg_s float64 deg/s | pitch rate at encounter
 theta0_deg float64 deg | angle of incidence |yaw| at encounter
 head_bridged bool - | the head reached the far edge above surface level
 traversed bool - | the CoM reached the far side
-outcome string - | traversed or fell
+outcome string - | traversed, fell, or undecided (the frames end before the outcome shows)
 max_reach_m float64 m | how far past the near edge the head got above the surface (NaN: bridged)
 """))
 

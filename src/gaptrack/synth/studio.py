@@ -203,7 +203,7 @@ def _write_trial_truth(folder: Path, name, preset, spec, motion, times, R_all, c
         "omega0_deg_s": np.degrees(motion.omega_encounter),
         "theta0_deg": abs(np.degrees(motion.yaw_encounter)),
         "head_bridged": motion.head_bridged, "traversed": motion.traversed,
-        "outcome": "traversed" if motion.traversed else "fell",
+        "outcome": motion.outcome,
         "max_reach_m": motion.max_reach_m,
     }])
     write_table(trial_df, folder / "trial.parquet", TRUTH_TRIAL, force=force)

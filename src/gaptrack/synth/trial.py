@@ -13,7 +13,9 @@ running (time constant ``recovery_s``) and the body runs on across; the trial is
 *traversed* once the CoM passes the far edge. Otherwise the head falls below surface
 level (``max_reach`` = how far beyond the near edge it got), the body keeps falling,
 stops moving forward when its head meets the far wall, and comes to rest on the gap
-floor: the trial *fell*.
+floor: the trial *fell* (shown once the body touches the floor or is all below the
+surface; on a cliff, once the head is). Frames that end before either outcome is shown
+leave the truth's outcome *undecided*.
 """
 
 from __future__ import annotations
@@ -108,6 +110,8 @@ class Motion:
         Body Euler angles (rad), docs/conventions.md.
     phase : ndarray of int, shape (T,)
         Index into ``PHASES``.
+    head_bridged, traversed, fell : bool
+        Outcomes the simulated frames show (see the module docstring).
     """
 
     t: NDArray[np.float64]
@@ -125,6 +129,13 @@ class Motion:
     head_bridged: bool
     traversed: bool
     max_reach_m: float
+    fell: bool
+
+    @property
+    def outcome(self) -> str:
+        """What the simulated frames show: traversed, fell, or undecided (they end before
+        the CoM crossed the far edge or the body fell: the trial is too short)."""
+        return "traversed" if self.traversed else "fell" if self.fell else "undecided"
 
     def pose(self, times: NDArray[np.float64]) -> tuple[NDArray, NDArray]:
         """Body rotation (N, 3, 3) and CoM (N, 3) at arbitrary times (linear interpolation)."""
@@ -200,7 +211,7 @@ def simulate_motion(spec: TrialSpec, preset: StudioPreset) -> Motion:
     # gap phase: the template, integrated with the studio's fine step
     beta, omega = float(pitch_e), float(omega_e)
     com_z = com_vz = 0.0
-    falling = bridged = stuck = landed = False
+    falling = bridged = stuck = landed = fell = False
     bridge_state = None
     max_reach = np.nan
     hx, hy = 0.0, float(spec.lateral_offset_m)
@@ -247,9 +258,13 @@ def simulate_motion(spec: TrialSpec, preset: StudioPreset) -> Motion:
                 elif not stuck:
                     stuck, hx = True, gap - 1e-4
             R = euler_to_matrix(yaw_e, beta, roll_e)
-            lowest = (hz + (corners - body.head_offset) @ R[2]).min()
-            if lowest <= -depth and not np.isnan(max_reach):
+            heights = hz + (corners - body.head_offset) @ R[2]
+            if heights.min() <= -depth and not np.isnan(max_reach):
                 landed = True
+            # the footage shows the fall once the body touches the floor, or is all
+            # below the surface (a cliff: once the head is)
+            fell = fell or landed or (not np.isnan(max_reach) and (
+                heights.max() < 0 or not np.isfinite(gap)))
             phase[i] = PHASES.index("free-fall" if falling else "support-loss")
         head[i] = hx, hy, hz
         yaw[i], pitch[i], roll[i] = yaw_e, beta, roll_e
@@ -264,4 +279,4 @@ def simulate_motion(spec: TrialSpec, preset: StudioPreset) -> Motion:
     del R_end, com_end
     return Motion(t, head, yaw, pitch, roll, phase, body, t_enc, float(v0), float(pitch_e),
                   float(omega_e), float(yaw_e), bridged, traversed,
-                  float(max_reach) if not bridged else float("nan"))
+                  float(max_reach) if not bridged else float("nan"), fell)
