@@ -299,6 +299,14 @@ def test_high_rms_frames_are_left_out_and_counted():
     assert row.status == "rejected" and "reprojection RMS" in row.reason
 
 
+def test_a_trial_whose_frames_all_fit_badly_says_so():
+    # e.g. a frame offset wrong by one frame: every multi-camera fit is off by pixels
+    _, body, _ = _steady()
+    row = _classify(ANIMAL, body.assign(reproj_rms_px=4.0), 0.03)
+    assert row.status == "rejected" and row.reason.startswith(
+        "most frames left out for reprojection RMS above 1 px")
+
+
 def test_a_recording_that_starts_at_the_gap_is_rejected():
     _, body, k_e = _steady()
     assert _classify(ANIMAL, body.iloc[k_e - 25:].reset_index(drop=True), 0.03).status == "ok"

@@ -311,7 +311,7 @@ def test_bad_trials_are_reported_and_the_rest_run(studio, reference, tmp_path):
     extra = Path(shutil.copytree(good, tmp_path / "extra"))
     shutil.copy(good / "lateral.mp4", extra / "topcam.mp4")
     entries = "".join(f'[[trial]]\nname = "{n}"\nfolder = "{tmp_path / n}"\n'
-                      f"gap_length_m = 0.04\n\n"
+                      f"gap_length_m = {0.8 if n == 'extra' else 0.04}\n\n"  # 0.8: in BL?
                       for n in ("missing-camera", "empty", "truncated", "nowhere", "extra"))
     text = (studio / "session.toml").read_text().split("[[trial]]")[0]
     config_path = tmp_path / "bad.toml"
@@ -324,6 +324,7 @@ def test_bad_trials_are_reported_and_the_rest_run(studio, reference, tmp_path):
     assert (reports["extra"].status, reports["extra"].reason) == (
         "rejected", "recording starts too close to the gap (8 frames before the encounter)")
     assert any("topcam.mp4" in w for w in reports["extra"].warnings)
+    assert any("16 body lengths" in w and "metres" in w for w in reports["extra"].warnings)
     assert reports["missing-camera"].status == "error"
     assert "lateral" in reports["missing-camera"].reason
     assert str(missing) in reports["missing-camera"].reason

@@ -168,7 +168,11 @@ def classify_trial(body: pd.DataFrame, *, trial: str, fps: float, model: RigidBo
                   np.nanmax(raw["head_x"]) > -0.05 * b else "stopped before the gap")
         with np.errstate(invalid="ignore"):
             k_e = _first(body_in["head_x_m"].to_numpy(float) >= 0.0, 0)
-        if k_e is not None and high_rms[max(k_e - WINDOW, 0):k_e + 1].any():
+        posed = np.isfinite(body_in["com_x_m"].to_numpy(float))
+        if high_rms.sum() > 0.5 * posed.sum():
+            reason = (f"most frames left out for reprojection RMS above "
+                      f"{opts.max_reproj_rms_px:g} px (frame offsets or calibration wrong?)")
+        elif k_e is not None and high_rms[max(k_e - WINDOW, 0):k_e + 1].any():
             reason = (f"reprojection RMS above {opts.max_reproj_rms_px:g} px in the frames "
                       "before the encounter")
         return _finish(row | {"status": "rejected", "reason": reason})
