@@ -332,3 +332,16 @@ def test_the_studio_truth_is_undecided_when_its_frames_end_before_the_outcome(n_
     assert motion.head_bridged and motion.outcome == outcome
     row = _classify(ROBOT, body, spec.gap_length_m)
     assert row.outcome == outcome
+
+
+def test_left_out_frames_are_missing_from_the_kinematics_too(tmp_path):
+    from gaptrack.reconstruct.run import trial_kinematics
+
+    shutil.copytree(PIPELINES, tmp_path, dirs_exist_ok=True)
+    config = load_config(tmp_path / "animal.toml")
+    _, body, k_e = _steady()
+    body.loc[k_e + 30, "reproj_rms_px"] = 29.0
+    kin, trial = trial_kinematics(body, config, gap_length_m=0.03)
+    assert kin.pitch_deg.iloc[k_e + 29: k_e + 33].isna().all()  # windows k-2..k+1 holding it
+    assert kin.pitch_deg.iloc[[k_e + 28, k_e + 33]].notna().all()
+    assert trial.iloc[0].n_high_rms_outcome == 1

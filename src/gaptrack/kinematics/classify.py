@@ -135,6 +135,16 @@ def _column(body: pd.DataFrame, name: str, default: object) -> NDArray:
     return body[name].fillna(default).to_numpy()
 
 
+def leave_out_high_rms(body: pd.DataFrame, max_reproj_rms_px: float
+                       ) -> tuple[pd.DataFrame, NDArray[np.bool_]]:
+    """A copy of a ``body`` table with the poses of frames whose reprojection RMS is above
+    ``max_reproj_rms_px`` set to NaN (as if untracked), and the mask of those frames."""
+    high_rms = _column(body, "reproj_rms_px", 0.0).astype(float) > max_reproj_rms_px
+    body = body.copy()
+    body.loc[high_rms, list(_POSE_COLUMNS)] = np.nan
+    return body, high_rms
+
+
 def classify_trial(body: pd.DataFrame, *, trial: str, fps: float, model: RigidBody,
                    gap_length_m: float, gap_depth_m: float, track_width_m: float,
                    options: ClassifyOptions | None = None,
@@ -153,10 +163,8 @@ def classify_trial(body: pd.DataFrame, *, trial: str, fps: float, model: RigidBo
     b = model.template.length_m
     row = {"trial": trial, "individual": individual or model.name, "status": "ok",
            "reason": "", "gap_length_m": gap_length_m, "outcome": UNDECIDED}
-    rms = _column(body, "reproj_rms_px", 0.0).astype(float)
-    high_rms = rms > opts.max_reproj_rms_px
-    body_in, body = body, body.copy()
-    body.loc[high_rms, list(_POSE_COLUMNS)] = np.nan
+    body_in = body
+    body, high_rms = leave_out_high_rms(body_in, opts.max_reproj_rms_px)
     raw = raw_series(body, fps)
     tracked = np.isfinite(raw["com_x"]) & np.isfinite(raw["pitch"])
     single = _column(body, "single_camera", False).astype(bool) & tracked

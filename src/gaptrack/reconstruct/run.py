@@ -434,12 +434,13 @@ def trial_kinematics(body_table: pd.DataFrame, config: PipelineConfig, *,
                      individual: str = "") -> tuple[pd.DataFrame, pd.DataFrame]:
     """The ``kinematics`` and one-row ``trial`` tables of a body table (gaptrack.kinematics)."""
     from gaptrack.kinematics import ClassifyOptions, classify_trial, kinematics
+    from gaptrack.kinematics.classify import leave_out_high_rms
 
-    kin = kinematics(body_table, config.fps)
+    options = ClassifyOptions.from_table(dict(config.classify))
+    kin = kinematics(leave_out_high_rms(body_table, options.max_reproj_rms_px)[0], config.fps)
     trial = classify_trial(body_table, trial=trial_name, fps=config.fps, model=config.body,
                            gap_length_m=gap_length_m, gap_depth_m=config.track.gap_depth_m,
-                           track_width_m=config.track.width_m,
-                           options=ClassifyOptions.from_table(dict(config.classify)),
+                           track_width_m=config.track.width_m, options=options,
                            individual=individual)
     return kin, trial
 
