@@ -20,27 +20,11 @@ from gaptrack.errors import ConfigError
 from gaptrack.kinematics import ClassifyOptions, classify_trial
 from gaptrack.kinematics.classify import gap_length_warning
 from gaptrack.synth.presets import ANIMAL, ROBOT
-from gaptrack.synth.studio import truth_body_frame
-from gaptrack.synth.trial import TrialSpec, box_corners, simulate_motion
+from gaptrack.synth.trial import TrialSpec, box_corners
+from tests.test_kinematics import _model, _truth
 
 FPS = 500.0
 PIPELINES = Path(__file__).resolve().parents[1] / "pipelines"
-
-
-def _model(preset):
-    b = preset.body
-    return load_body({"length_m": b.length_m, "mass_kg": b.template.mass_kg,
-                      "hip_height_m": b.template.hip_height_m,
-                      "inertia_kg_m2": b.template.inertia_kg_m2,
-                      "head_m": list(b.head_offset),
-                      "box_m": [b.length_m, b.width_m, b.thickness_m],
-                      "tags": [{"id": b.tag_id, "size_m": b.tag_size_m,
-                                "position_m": list(b.tag_offset_m)}]})
-
-
-def _truth(preset, spec):
-    motion = simulate_motion(spec, preset)
-    return motion, truth_body_frame(motion, np.arange(spec.n_frames) / FPS)
 
 
 def _classify(preset, body, gap, model=None, **kw):
