@@ -174,8 +174,7 @@ def classify_trial(body: pd.DataFrame, *, trial: str, fps: float, model: RigidBo
         seen = np.isfinite(raw["head_x"])
         reason = ("left the cameras' view or lost the tag" if not seen.any() or
                   np.nanmax(raw["head_x"]) > -0.05 * b else "stopped before the gap")
-        with np.errstate(invalid="ignore"):
-            k_e = _first(body_in["head_x_m"].to_numpy(float) >= 0.0, 0)
+        k_e = _first(body_in["head_x_m"].to_numpy(float) >= 0.0, 0)
         posed = np.isfinite(body_in["com_x_m"].to_numpy(float))
         if high_rms.sum() > 0.5 * posed.sum():
             reason = (f"most frames left out for reprojection RMS above "
@@ -205,11 +204,10 @@ def classify_trial(body: pd.DataFrame, *, trial: str, fps: float, model: RigidBo
     k_fall, k_reach = _first(fell_head, k_e), _first(reached, k_e)
     bridged = k_reach is not None and (k_fall is None or k_reach < k_fall)
     # the body: traversed or fell, whichever a measured frame shows first
-    with np.errstate(invalid="ignore"):
-        over_gap = (com_x >= 0.0) & (com_x <= gap_length_m)
-        on_floor = low[:, 2] <= -gap_depth_m + opts.floor_tolerance_m
-        events = {"fell": measured & (on_floor | ((high[:, 2] < 0.0) & over_gap)),
-                  "traversed": measured & (com_x >= gap_length_m) & (com_z >= 0.0)}
+    over_gap = (com_x >= 0.0) & (com_x <= gap_length_m)
+    on_floor = low[:, 2] <= -gap_depth_m + opts.floor_tolerance_m
+    events = {"fell": measured & (on_floor | ((high[:, 2] < 0.0) & over_gap)),
+              "traversed": measured & (com_x >= gap_length_m) & (com_z >= 0.0)}
     if not finite_gap:
         events = {"fell": events["fell"] | fell_head}
     firsts = {name: _first(mask, k_e) for name, mask in events.items()}
@@ -228,9 +226,7 @@ def classify_trial(body: pd.DataFrame, *, trial: str, fps: float, model: RigidBo
     head_decided = min(k for k in (k_fall, k_reach, end) if k is not None)
     ic_window = np.zeros(n, bool)
     ic_window[k_e - WINDOW:k_e] = True
-    with np.errstate(invalid="ignore"):
-        k_c = _first(com_x >= 0.0, k_e)
-    ic_window[k_e:max(n if k_c is None else k_c, k_e + 1)] = True  # the omega0 frames
+    ic_window[k_e:ic.omega_stop] = True
     outcome_window = after & (np.arange(n) <= end)
     d = float(max_gap(model.template, ic.v0, ic.beta0, ic.omega0, ic.theta0)) if (
         ic.v0 > 0 and np.isfinite(ic.omega0)) else float("nan")

@@ -174,6 +174,8 @@ class InitialConditions:
     heading_minus_yaw: float
     up_to_forward: float
     n_omega_frames: int
+    omega_stop: int
+    """The frame after the last ``omega0`` frame (``k_e .. omega_stop - 1``)."""
 
 
 def initial_conditions(body: pd.DataFrame, fps: float, hip_height_m: float
@@ -198,7 +200,8 @@ def initial_conditions(body: pd.DataFrame, fps: float, hip_height_m: float
 
     passed = np.flatnonzero(np.nan_to_num(com_x, nan=-np.inf) >= 0.0)
     k_c = int(passed[passed >= k_e][0]) if np.any(passed >= k_e) else len(com_x)
-    omega = raw["omega"][k_e:max(k_c, k_e + 1)]
+    omega_stop = max(k_c, k_e + 1)
+    omega = raw["omega"][k_e:omega_stop]
     omega = omega[np.isfinite(omega)]
     alpha0 = float(np.angle(np.mean(np.exp(1j * raw["yaw"][window]))))
     theta0 = abs(alpha0)
@@ -215,4 +218,4 @@ def initial_conditions(body: pd.DataFrame, fps: float, hip_height_m: float
         float(_wrap(mean("roll"))),
         float(v0 / np.sqrt(G * hip_height_m)),
         float(np.angle(np.exp(1j * (heading - alpha0)))),
-        float(vz / vx), int(omega.size))
+        float(vz / vx), int(omega.size), omega_stop)
