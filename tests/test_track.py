@@ -155,10 +155,10 @@ def test_a_tag_entering_a_static_scene_is_found_where_it_changed(monkeypatch):
     frames = [finish(background.copy(), rng, 1.0) for _ in range(12)]
     frames += [finish(render(tag_id, corners + np.array([8.0 * k, 0.0]), background), rng, 1.0)
                for k in range(1, 14)]
-    calls = {"full": 0, "changed": []}
+    calls = {"full": [], "changed": []}
     real_full, real_changes = module._detect_grey, module._search_changes
-    monkeypatch.setattr(module, "_detect_grey",
-                        lambda *a: calls.__setitem__("full", calls["full"] + 1) or real_full(*a))
+    monkeypatch.setattr(module, "_detect_grey", lambda *a: calls["full"].append(
+        out := real_full(*a)) or out)
     monkeypatch.setattr(module, "_search_changes", lambda *a: calls["changed"].append(
         out := real_changes(*a)) or out)
     tracked = list(track(frames, empty_every=2))  # frames 0, 1 searched whole, then 3, 5, ...
@@ -167,7 +167,11 @@ def test_a_tag_entering_a_static_scene_is_found_where_it_changed(monkeypatch):
         assert [d.tag_id for d in dets] == [d.tag_id for d in full]
         for a, b in zip(full, dets, strict=True):
             np.testing.assert_allclose(b.corners, a.corners, atol=0.01)
-    assert any(tracked) and calls["full"] == 2  # only the first two frames were searched whole
+    # only the first two frames were searched whole to find tags; a skipped frame before
+    # the first sighting, where following the tag back fails, is searched whole to
+    # confirm that it shows none
+    assert any(tracked) and 2 <= len(calls["full"]) <= 3
+    assert not any(found for found, _ in calls["full"])
     assert any(found for found in calls["changed"])  # the tag was found by a window search
 
 

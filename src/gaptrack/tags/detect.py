@@ -227,54 +227,81 @@ def _search_image(grey: NDArray[np.uint8], scale: int) -> NDArray[np.uint8]:
 
 def _binarise(
     small: NDArray[np.uint8], threshold: float | None, c_offset: float | None, sigma: float = 0.0
-) -> tuple[NDArray[np.uint8], float]:
-    """Dark-pixel mask (0/1) of the search image and the adaptive offset used.
+) -> tuple[NDArray[np.uint8], NDArray[np.uint8], float]:
+    """Dark- and bright-pixel masks (0/1) of the search image and the adaptive offset used.
 
-    ``c_offset`` None estimates it from the image and the pixel noise ``sigma``:
-    ``max(4.5, 3.5 sigma, 3 sigma_local)``.
-    Isolated dark pixels and pairs (fewer than two dark 8-neighbours) are cleared: they
-    cannot belong to a closed ring, and they dominate the contour count on texture.
+    A pixel is dark if it lies at least ``C`` below its neighbourhood mean, bright if at
+    least ``C`` above it (with a manual global ``threshold``: below it, or not).
+    ``c_offset`` None estimates ``C`` from the image and the pixel noise ``sigma``:
+    ``max(4.5, 3.5 sigma, 3 sigma_local)``. Pixels with fewer than two 8-neighbours of
+    their kind are cleared: they cannot belong to a closed ring, and they dominate the
+    contour count on texture.
     """
     if threshold is not None:
-        _, binary = cv2.threshold(small, threshold * 255.0, 1, cv2.THRESH_BINARY_INV)
-        return binary, 0.0
+        _, dark = cv2.threshold(small, threshold * 255.0, 1, cv2.THRESH_BINARY_INV)
+        return _clear_specks(dark), _clear_specks(1 - dark), 0.0
     mean = cv2.blur(small, (_BLOCK, _BLOCK), borderType=cv2.BORDER_REPLICATE)
     if c_offset is None:
         c_offset = max(_MIN_C, 3.5 * sigma, 3.0 * _local_sigma(small, mean))
-    # dark: at least ceil(C) below the (rounded) mean, as cv2.adaptiveThreshold
-    _, binary = cv2.threshold(
-        cv2.subtract(mean, small), np.ceil(c_offset) - 1, 1, cv2.THRESH_BINARY
-    )
-    count = cv2.boxFilter(binary, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
-    return cv2.bitwise_and(binary, cv2.compare(count, 3, cv2.CMP_GE)), c_offset
+    # at least ceil(C) from the (rounded) mean, as cv2.adaptiveThreshold
+    level = np.ceil(c_offset) - 1
+    _, dark = cv2.threshold(cv2.subtract(mean, small), level, 1, cv2.THRESH_BINARY)
+    _, bright = cv2.threshold(cv2.subtract(small, mean), level, 1, cv2.THRESH_BINARY)
+    return _clear_specks(dark), _clear_specks(bright), c_offset
+
+
+def _clear_specks(mask: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    """``mask`` (0/1) without pixels that have fewer than two set 8-neighbours."""
+    count = cv2.boxFilter(mask, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    return cv2.bitwise_and(mask, cv2.compare(count, 3, cv2.CMP_GE))
 
 
 def _candidates(
-    binary: NDArray[np.uint8], scale: int, min_side_px: float
-) -> NDArray[np.float64]:
-    """Convex dark quadrilaterals, shape (N, 4, 2), px at full resolution, clockwise."""
-    contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    dark: NDArray[np.uint8], bright: NDArray[np.uint8], scale: int, min_side_px: float
+) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """Candidate outer squares, shape (N, 4, 2), px at full resolution, clockwise; and
+    whether each comes from a white square (N,).
+
+    Outer boundaries of dark components give the black ring's outline. Outer boundaries
+    of bright components give the white square inside the ring (cells 1 to 8 of the
+    9-cell grid), whose outer corners follow through the square's homography: a tag cut
+    at its black border on a dark body has no outline of its own, only its white square.
+    """
+    inner = (TAG_CELLS - 2) / TAG_CELLS  # white square side / outer side
+    dark_q = _outer_quads(dark, min_side_px / scale)
+    white_q = _outer_quads(bright, inner * min_side_px / scale)
+    q = np.concatenate([dark_q, white_q])
+    white = np.arange(len(q)) >= len(dark_q)
+    if len(q) == 0:
+        return q, white
+    # contour points are centres of the outermost pixels: the edge lies ~half a pixel
+    # further out; then pixel centres of the search scale to full resolution
+    centre = q.mean(1, keepdims=True)
+    radial = q - centre
+    q = centre + radial * (1 + 0.7 / np.maximum(np.linalg.norm(radial, axis=2, keepdims=True), 1))
+    q = scale * (q + 0.5) - 0.5
+    if white.any():
+        q[white] = _remap_cells(q[white], 1.0, TAG_CELLS - 1.0, 0.0, float(TAG_CELLS))
+    return q, white
+
+
+def _outer_quads(mask: NDArray[np.uint8], min_side: float) -> NDArray[np.float64]:
+    """Convex quadrilaterals (N, 4, 2), clockwise, approximating outer boundaries of
+    components of ``mask`` (any nesting) with sides of at least about ``min_side``."""
+    contours, hierarchy = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
     if not contours:
         return np.empty((0, 4, 2))
-    min_side = min_side_px / scale
-    min_len = 2.6 * min_side
     lengths = np.fromiter(map(len, contours), dtype=np.int64, count=len(contours))
     quads = [
         approx
-        for i in np.flatnonzero((hierarchy[0, :, 3] < 0) & (lengths >= min_len))
+        for i in np.flatnonzero((hierarchy[0, :, 3] < 0) & (lengths >= 2.6 * min_side))
         if (approx := _quad(contours[i])) is not None
     ]
     if not quads:
         return np.empty((0, 4, 2))
     q = np.asarray(quads, dtype=np.float64)
     sides = _side_lengths(q)
-    q = _clockwise(q[(sides.min(1) >= 0.8 * min_side) & (sides.min(1) >= 0.25 * sides.max(1))])
-    # contour points are centres of the outermost dark pixels; the edge lies ~half a
-    # pixel further out, then map pixel centres of the search scale to full resolution
-    centre = q.mean(1, keepdims=True)
-    radial = q - centre
-    q = centre + radial * (1 + 0.7 / np.maximum(np.linalg.norm(radial, axis=2, keepdims=True), 1))
-    return scale * (q + 0.5) - 0.5
+    return _clockwise(q[(sides.min(1) >= 0.8 * min_side) & (sides.min(1) >= 0.25 * sides.max(1))])
 
 
 def _quad(contour: NDArray[np.int32]) -> NDArray[np.int32] | None:
@@ -429,26 +456,45 @@ _ALONG = _SIDE_START[:, None, :] + TAG_CELLS * _EDGE_T[None, :, None] * _SIDE_DI
 
 
 # ring-pass samples in cell coordinates: point = base + half * spread, where half is the
-# quad's profile half-width (cells); axes (side 4, along K, edge 2 (outer, inner), M)
+# quad's profile half-width (cells); axes (side 4, along K, edge 3, M). The edges lie 0, 1
+# and 2 cells inside the outer side: the black ring's outer and inner edges, and the
+# white ring's inner edge (against the code cells)
+_EDGE_DEPTH = np.array([0.0, -1.0, -2.0])
 _RING_BASE = np.broadcast_to(
-    _ALONG[:, :, None, None, :] + np.array([0.0, -1.0])[None, None, :, None, None]
-    * _SIDE_OUT[:, None, None, None, :], (4, _EDGE_T.size, 2, _PROFILE_U.size, 2)).copy()
+    _ALONG[:, :, None, None, :] + _EDGE_DEPTH[None, None, :, None, None]
+    * _SIDE_OUT[:, None, None, None, :],
+    (4, _EDGE_T.size, _EDGE_DEPTH.size, _PROFILE_U.size, 2)).copy()
 _RING_SPREAD = np.broadcast_to(
     _PROFILE_U[None, None, None, :, None] * _SIDE_OUT[:, None, None, None, :],
     _RING_BASE.shape).copy()
 _PROFILE_MID = 0.5 * (_PROFILE_U[1:] + _PROFILE_U[:-1])
-_RISING = np.array([1.0, -1.0])[:, None]  # outer edge rises outward, inner edge falls
+_RISING = np.array([1.0, -1.0, 1.0])[:, None]  # each edge's sign of change outward
+_CODE_ROW = _ALONG - 2.5 * _SIDE_OUT[:, None, :]  # centres of the outer code cells (4, K, 2)
+# inner edges are used only half a cell or more from the white square's corners, where
+# the perpendicular edge of the next side does not reach into their profiles
+_AWAY_FROM_CORNERS = np.abs(TAG_CELLS * _EDGE_T - TAG_CELLS / 2) <= TAG_CELLS / 2 - 1.5
 
 
 def _ring_edge_points(
     grey: NDArray[np.uint8], q: NDArray[np.float64]
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Outer-edge points (N, 4, K, 2) and weights (N, 4, K) from the black-ring centre line.
+    """Outer-edge points (N, 4, K, 2) and weights (N, 4, K) from the edges of the rings.
 
     Each edge position is the centroid of its profile's derivative lobe, in units of
-    the half-width ``half`` around the current side (outer edge) or one cell inside it
-    (inner edge); the ring centre line lies at the mean of the two, and the outer edge
-    half a cell outside that: ``0.5 * half * (r_out + r_in)`` from the current side.
+    the half-width ``half`` around its nominal depth. Blur erodes a lobe on the side of a
+    neighbouring edge one cell away, so only the midpoint of the two edges of a one-cell
+    stripe is unbiased:
+
+    * where the surround is brighter than the ring, the black ring's centre line, half a
+      cell inside the outer edge: ``0.5 * half * (r_0 + r_1)`` from the current side;
+    * where the outer edge has less than half the inner edge's contrast (a tag cut at its
+      border on a dark body) and the code cell inside is black, the centre line of the
+      white ring, 1.5 cells inside: ``0.5 * half * (r_1 + r_2)``;
+    * there, where the code cell is white, the black ring's inner edge, which then has
+      no neighbouring edge on either side: ``half * r_1``.
+
+    Points next to a code cell that is neither clearly black nor white, or within
+    half a cell of the white square's corners, get no weight there.
     """
     hom = _homographies(q)
     cell_px = _side_lengths(q).mean(1) / TAG_CELLS  # (N,)
@@ -457,9 +503,22 @@ def _ring_edge_points(
     prof = _sample(grey, _apply(hom, cells))  # (N, 4, K, E, M)
     lobe = np.clip(np.diff(prof, axis=-1) * _RISING, 0.0, None)  # (N, 4, K, E, M-1)
     rel = (lobe @ _PROFILE_MID) / np.maximum(lobe.sum(-1), 1e-6)  # (N, 4, K, E)
-    shift = 0.5 * half[:, None, None] * rel.sum(-1)  # outer edge from the current side, cells
+    peak = lobe.max(-1)  # (N, 4, K, E)
+    # the inner edge's levels: white ring and black ring, per side
+    white = _median16(prof[..., 1, 0])
+    black = _median16(prof[..., 1, -1])
+    contrast = white - black  # (N, 4, 1)
+    lit = (prof[..., 0, -1] - prof[..., 0, 0]) >= 0.5 * contrast  # (N, 4, K)
+    code = (_sample(grey, _apply(hom, _CODE_ROW[None])) - black) / np.maximum(contrast, 1e-6)
+    code_black, code_white = code < 0.25, code > 0.75
+    shift = np.where(lit, 0.5 * (rel[..., 0] + rel[..., 1]),
+                     np.where(code_black, 0.5 * (rel[..., 1] + rel[..., 2]), rel[..., 1]))
+    weight = np.where(lit, np.minimum(peak[..., 0], peak[..., 1]),
+                      np.where(code_black, np.minimum(peak[..., 1], peak[..., 2]),
+                               np.where(code_white, peak[..., 1], 0.0)) * _AWAY_FROM_CORNERS)
+    shift *= half[:, None, None]
     edge = _ALONG[None] + shift[..., None] * _SIDE_OUT[None, :, None, :]  # (N, 4, K, 2)
-    return _apply(hom, edge), lobe.max(-1).min(-1)
+    return _apply(hom, edge), weight
 
 
 def _apply(hom: NDArray[np.float64], pts: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -630,54 +689,75 @@ def _detect_grey(
     levels: _Levels | None = None,
 ) -> tuple[list[Detection], _Levels]:
     """Detections in a grey frame; levels estimated here unless given."""
-    quads, levels = _search(grey, threshold, min_side_px, levels)
-    return _verify(grey, quads, codebook, min_side_px, max_errors, refine, levels.sigma), levels
+    quads, white, levels = _search(grey, threshold, min_side_px, levels)
+    return _verify(grey, quads, white, codebook, min_side_px, max_errors, refine,
+                   levels.sigma), levels
 
 
 def _search(
     grey: NDArray[np.uint8], threshold: float | None, min_side_px: float, levels: _Levels | None
-) -> tuple[NDArray[np.float64], _Levels]:
-    """Candidate quads (N, 4, 2) of a grey frame or window, and the levels used."""
+) -> tuple[NDArray[np.float64], NDArray[np.bool_], _Levels]:
+    """Candidate quads (N, 4, 2) of a grey frame or window, whether each comes from a
+    white square (N,), and the levels used."""
     scale = _search_scale(min_side_px)
     if min(grey.shape) < max(8, 2 * scale):
-        return np.empty((0, 4, 2)), levels or _Levels(0.0, _MIN_C)
+        return np.empty((0, 4, 2)), np.empty(0, dtype=bool), levels or _Levels(0.0, _MIN_C)
     sigma = _noise_sigma(grey) if levels is None else levels.sigma
-    binary, c_offset = _binarise(
+    dark, bright, c_offset = _binarise(
         _search_image(grey, scale), threshold, None if levels is None else levels.c_offset, sigma
     )
-    return _candidates(binary, scale, min_side_px), _Levels(sigma, c_offset)
+    return *_candidates(dark, bright, scale, min_side_px), _Levels(sigma, c_offset)
 
 
 def _verify(
     grey: NDArray[np.uint8],
     quads: NDArray[np.float64],
+    white: NDArray[np.bool_],
     codebook: Codebook,
     min_side_px: float,
     max_errors: int | None,
     refine: bool,
     sigma: float,
 ) -> list[Detection]:
-    """Ring test, refinement and decoding of candidate quads (N, 4, 2) of ``grey``."""
+    """Ring test, refinement and decoding of candidate quads (N, 4, 2) of ``grey``;
+    ``white`` (N,) marks those found as a white square (see :func:`_candidates`)."""
     if len(quads) == 0:
         return []
     plausible = _plausible(grey, quads)
-    n_shrunk = 0
-    if not plausible.all():
+    retry = ~plausible & ~white
+    shrunk = np.empty((0, 4, 2))
+    if retry.any():
         # a tag darker than its surroundings (shade): the white margin joins the dark
         # component and the outline is one cell too large on each side
-        shrunk = _remap_cells(quads[~plausible], 0.0, TAG_CELLS + 2.0, 1.0, TAG_CELLS + 1.0)
+        shrunk = _remap_cells(quads[retry], 0.0, TAG_CELLS + 2.0, 1.0, TAG_CELLS + 1.0)
         shrunk = shrunk[_plausible(grey, shrunk)]
-        quads, n_shrunk = np.concatenate([quads[plausible], shrunk]), len(shrunk)
-    else:
-        quads = quads[plausible]
-    if refine and len(quads):
-        ring_first = np.arange(len(quads)) >= len(quads) - n_shrunk
-        quads, ok = _refine(grey, quads, ring_first)
-        quads = quads[ok]
+    outlines = np.concatenate([quads[plausible & ~white], shrunk])
+    squares = quads[plausible & white]
+    # shrunk outlines and white squares start with a ring pass: an outer-edge search
+    # would lock onto the margin's outer edge, or find no edge on a dark body
+    ring_first = np.arange(len(outlines)) >= len(outlines) - len(shrunk)
+    if refine and len(outlines):
+        outlines, ok = _refine(grey, outlines, ring_first)
+        outlines = outlines[ok]
+    # a tag with a white margin shows both its outline and its white square: the
+    # square is refined only where no outline was
+    squares = squares[_far_from(squares, outlines)]
+    if refine and len(squares):
+        squares, ok = _refine(grey, squares, np.ones(len(squares), dtype=bool))
+        squares = squares[ok]
+    quads = np.concatenate([outlines, squares])
     quads = quads[_side_lengths(quads).min(1) >= min_side_px]
     if len(quads) == 0:
         return []
     return _decode(grey, quads, codebook, max_errors, sigma)
+
+
+def _far_from(quads: NDArray[np.float64], others: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """Whether each quad (N, 4, 2) lies more than a quarter side from every other (M, 4, 2)."""
+    if len(others) == 0 or len(quads) == 0:
+        return np.ones(len(quads), dtype=bool)
+    gap = np.linalg.norm(quads.mean(1)[:, None] - others.mean(1)[None], axis=2).min(1)
+    return gap > 0.25 * _side_lengths(quads).mean(1)
 
 
 _UNSURE = 0.5

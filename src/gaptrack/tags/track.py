@@ -386,10 +386,12 @@ def _search_windows(grey: NDArray[np.uint8], windows: list[tuple[int, int, int, 
     """Tags from the candidate search of each window ``(u0, v0, u1, v1)`` of ``grey``,
     with the levels of the last full-frame search; all candidates verified together."""
     book, threshold, min_side_px, max_errors, refine = options
-    candidates = [_search(grey[v0:v1, u0:u1], threshold, min_side_px, levels)[0]
-                  + np.array([u0, v0], dtype=np.float64) for u0, v0, u1, v1 in windows]
-    return _verify(grey, np.concatenate(candidates), book, min_side_px, max_errors, refine,
-                   levels.sigma)
+    found = [_search(grey[v0:v1, u0:u1], threshold, min_side_px, levels)[:2]
+             for u0, v0, u1, v1 in windows]
+    quads = np.concatenate([q + np.array([u0, v0], dtype=np.float64)
+                            for (q, _), (u0, v0, _, _) in zip(found, windows, strict=True)])
+    white = np.concatenate([w for _, w in found])
+    return _verify(grey, quads, white, book, min_side_px, max_errors, refine, levels.sigma)
 
 
 def _search_changes(frame: NDArray, reference: NDArray[np.uint8], levels: _Levels,
