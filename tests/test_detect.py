@@ -245,6 +245,30 @@ def test_real_bumblebee_scale_example():
     assert 40 < side.mean() < 60
 
 
+def test_real_bumblebee_read_as_grey():
+    img = cv2.imread(str(_real("scaleExample.png")), cv2.IMREAD_GRAYSCALE)
+    assert [d.tag_id for d in detect(img)] == [2615]
+
+
+def test_real_bumblebee_cut_at_its_border_on_a_dark_body_in_dim_light():
+    """The real tag with everything outside its black square painted as dark as the ring
+    (a tag cut at its border, glued on a dark body), then dimmed to grey levels 16-91 as
+    in a dim arena: only the white square stands out, and it is found."""
+    img = cv2.imread(str(_real("scaleExample.png")), cv2.IMREAD_GRAYSCALE)
+    corners = detect(img)[0].corners
+    inside = np.zeros(img.shape, np.uint8)
+    cv2.fillConvexPoly(inside, np.round(corners * 16).astype(np.int32), 1, cv2.LINE_AA, 4)
+    rng = np.random.default_rng(3)
+    ring_level = np.percentile(img[inside > 0], 5)
+    body = ring_level + rng.normal(0.0, 2.0, img.shape)
+    cut = np.where(inside > 0, img, body)
+    lo, hi = np.percentile(img, [1, 99.9])
+    dim = (16 + (cut - lo) * (91 - 16) / (hi - lo)).clip(0, 255).astype(np.uint8)
+    found = detect(dim)
+    assert [d.tag_id for d in found] == [2615]
+    assert np.abs(found[0].corners - corners).max() < 1.0
+
+
 def test_real_keyed_sheet_0_99():
     pdfium = pytest.importorskip("pypdfium2")
     pdf = pdfium.PdfDocument(str(_real("0-99keyed.pdf")))

@@ -6,44 +6,57 @@ Algorithm
    OpenCV's luma weights; uint16 is scaled to 8 bits from its bit depth (the smallest of
    8, 10, 12, 14 or 16 bits that holds the frame's maximum), so 10/12-bit camera data is
    not crushed into the bottom of the range.
-2. **Candidates.** The outer black square of a tag is darker than the white paper around
-   it, whatever the illumination, so the image is binarised with a local-mean adaptive
-   threshold (box filter, i.e. O(1) per pixel): a pixel is dark if it lies at least ``C``
-   below the mean of its neighbourhood. ``C`` is not tuned by hand: it is
+2. **Candidates.** The image is compared with its local mean (box filter, i.e. O(1) per
+   pixel): a pixel is dark if it lies at least ``C`` below the mean of its
+   neighbourhood, bright if at least ``C`` above it. ``C`` is not tuned by hand: it is
    ``max(4.5, 3.5 sigma, 3 sigma_local)`` where ``sigma`` is the frame's pixel noise,
    estimated robustly from the median absolute difference of horizontally adjacent
    pixels, and ``sigma_local`` the robust spread (MAD) of pixel minus neighbourhood mean,
-   which also holds the background texture at the neighbourhood's scale; so neither
-   noise nor texture floods the contour stage with speckles. Dark pixels with fewer than
-   two dark 8-neighbours (isolated pixels, pairs, line ends) are cleared, as they cannot
-   belong to a closed ring. Large tags, whose black ring is wider than the neighbourhood,
-   keep a closed dark band along the ring's outer edge, so one block size serves all
-   sizes. When ``min_side_px`` allows it (tags of at least 24 px), the search runs on a
-   2x or 4x area-downscaled image; everything after runs at full resolution. Outer
-   boundaries of dark components (``RETR_CCOMP``, so tags on a dark insect, inside a
-   hole of another component, are found) are approximated by polygons; convex
-   quadrilaterals of plausible size and shape are candidates, and a cheap ring test on
-   the rough quad (the centres of most ring cells on the right side of the tag's own
-   threshold) drops most of the others before refinement. A tag darker than its
-   surroundings (in shade on bright ground) has a white margin that is itself dark
-   against the local mean, so its outline is the margin's, one cell too large on each
-   side: a quad failing the ring test is tried again cut back from 11 to 9 cells.
+   which also holds the background texture at the neighbourhood's scale. A tag's rings
+   lie about half the tag's contrast from the mean, speckle of noise and texture only
+   just: so pixels are kept only within two pixels of one at least ``2 C`` from the
+   mean, which removes most of the contours a textured frame would otherwise trace.
+   Large tags, whose rings are wider than the neighbourhood, keep closed bands along the
+   rings' edges, so one block size serves all sizes. When ``min_side_px`` allows it
+   (tags of at least 24 px), the search runs on a 2x or 4x area-downscaled image;
+   everything after runs at full resolution. Outer boundaries (``RETR_CCOMP``, so that
+   components inside holes of others count) are approximated by polygons, and convex
+   quadrilaterals of plausible size and shape become candidates:
+
+   * of dark components: the black ring's outline, where the tag has a white margin or
+     a brighter surround;
+   * of bright components: the white square inside the black ring (cells 1 to 8 of the
+     9-cell grid), mapped to the outer square through its homography. Every tag has
+     it, also one cut at its black border and glued on a dark body (the paper's case,
+     and BEEtag's own examples), whose ring merges with the body and has no outline.
+
+   A cheap ring test on the rough quad (the centres of most ring cells on the right side
+   of the tag's own threshold) drops most of the others before refinement. A tag darker
+   than its surroundings (in shade on bright ground) has a white margin that is itself
+   dark against the local mean, so its outline is the margin's, one cell too large on
+   each side: an outline failing the ring test is tried again cut back from 11 to 9
+   cells. Outlines are refined first; a white square only where no outline of the same
+   tag converged.
 3. **Sub-pixel corners.** A first pass finds the outer edge along image normals of the
    candidate's sides (centroid of the positive, dark-to-bright outward, derivative).
    Then, through the current homography and in tag coordinates, intensity profiles are
-   sampled (bilinear, one ``cv2.remap`` for all candidates) across both edges of the
-   black ring at 16 points of each side, away from the corners (shrunk outlines start
-   here, as the outer-edge search would find the margin's outer edge). Blur erodes each
-   edge's derivative lobe on the ring side and pushes the two edge estimates apart by
-   the same amount, so their midpoint, the ring centre line, is unbiased; the outer
-   edge is put half a cell outside it. A weighted total-least-squares line with
-   outlier rejection is fitted per side (refitted without the outliers, if any) and
-   neighbouring lines are intersected. Such passes repeat, each quad on its own, until
-   no corner moves by more than 0.025 px (two to four ring passes; each step is about a
-   quarter of the previous one, so the remaining change is below 0.01 px), and quads
-   that do not converge (locked onto other structure) are dropped. Using whole
-   edges rather than the corner neighbourhood keeps corners accurate under blur, where
-   ``cv2.cornerSubPix`` is pulled toward the tag.
+   sampled (bilinear, one ``cv2.remap`` for all candidates) across the black ring's two
+   edges and the white ring's inner edge at 16 points of each side, away from the
+   corners (shrunk outlines and white squares start here). Blur erodes an edge's
+   derivative lobe on the side of a neighbouring edge one cell away, so the midpoint of
+   a one-cell stripe's two edges is unbiased, not each edge. Where the surround is
+   brighter than the ring, that is the black ring's centre line, and the outer edge is
+   put half a cell outside it. Where the outer edge has less than half the inner edge's
+   contrast (a dark surround), the outer edge is put 1.5 cells outside the white ring's
+   centre line where the code cell inside is black, and one cell outside the black
+   ring's inner edge (then an edge with no neighbour) where it is white. A weighted
+   total-least-squares line with outlier rejection is fitted per side (refitted without
+   the outliers, if any) and neighbouring lines are intersected. Such passes repeat,
+   each quad on its own, until no corner moves by more than 0.025 px (two to four ring
+   passes; each step is about a quarter of the previous one, so the remaining change is
+   below 0.01 px), and quads that do not converge (locked onto other structure) are
+   dropped. Using whole edges rather than the corner neighbourhood keeps corners
+   accurate under blur, where ``cv2.cornerSubPix`` is pulled toward the tag.
 4. **Verification and bits.** A homography maps the refined corners to the 9x9 cell grid;
    3x3 points in the central half of each cell are sampled bilinearly and averaged. The
    tag's own threshold is the midpoint of the mean black-ring and mean white-ring cell
@@ -87,6 +100,7 @@ __all__ = ["Detection", "detect", "to_grey"]
 
 _BLOCK = 13  # adaptive-threshold neighbourhood at the search scale, px
 _MIN_C = 4.5  # smallest adaptive-threshold offset, grey levels
+_NEAR_STRONG = np.ones((5, 5), np.uint8)  # reach of a strong pixel in the contrast masks
 _SUB = (-0.25, 0.0, 0.25)  # sample offsets inside a cell, cells
 _EDGE_T = np.linspace(0.12, 0.88, 16)  # sample positions along a side (fraction)
 _PROFILE_U = np.linspace(-1.0, 1.0, 17)  # samples along each edge-normal profile
@@ -243,11 +257,21 @@ def _binarise(
     mean = cv2.blur(small, (_BLOCK, _BLOCK), borderType=cv2.BORDER_REPLICATE)
     if c_offset is None:
         c_offset = max(_MIN_C, 3.5 * sigma, 3.0 * _local_sigma(small, mean))
+    return (_contrast_mask(cv2.subtract(mean, small), c_offset),
+            _contrast_mask(cv2.subtract(small, mean), c_offset), c_offset)
+
+
+def _contrast_mask(excess: NDArray[np.uint8], c_offset: float) -> NDArray[np.uint8]:
+    """Pixels (0/1) at least ``C`` beyond their neighbourhood mean (``excess`` is how far),
+    kept only within two pixels of one at least ``2 C`` beyond it.
+
+    A tag's rings lie far beyond the mean (half the tag's contrast); speckle of noise and
+    texture only just, and it is most of the contours a frame would otherwise trace.
+    """
     # at least ceil(C) from the (rounded) mean, as cv2.adaptiveThreshold
-    level = np.ceil(c_offset) - 1
-    _, dark = cv2.threshold(cv2.subtract(mean, small), level, 1, cv2.THRESH_BINARY)
-    _, bright = cv2.threshold(cv2.subtract(small, mean), level, 1, cv2.THRESH_BINARY)
-    return _clear_specks(dark), _clear_specks(bright), c_offset
+    _, mask = cv2.threshold(excess, np.ceil(c_offset) - 1, 1, cv2.THRESH_BINARY)
+    _, strong = cv2.threshold(excess, np.ceil(2.0 * c_offset) - 1, 1, cv2.THRESH_BINARY)
+    return cv2.bitwise_and(mask, cv2.dilate(strong, _NEAR_STRONG))
 
 
 def _clear_specks(mask: NDArray[np.uint8]) -> NDArray[np.uint8]:
