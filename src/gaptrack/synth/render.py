@@ -10,7 +10,8 @@ filter, so the edges of a noise-free render sit where ``Camera.project`` puts th
 The static scene is rendered once per camera; :meth:`Renderer.render` re-renders only the
 tiles that the moving quads may cover, with all quads, and averages the shutter samples
 (motion blur). Radiance is albedo times the quad's ``shade`` (the scene builder's
-lighting); :func:`finish` turns it into the grey levels a camera records.
+lighting), plus a :class:`Gloss` highlight on glossy quads; :func:`finish` turns it into the
+grey levels a camera records (defocus blur, exposure, light field, vignetting, noise).
 
 Geometry is evaluated per sample in float32 in the camera frame: each quad is a plane
 homography ``(a, b, z) = (p_a . d, p_b . d, c_z) / (n . d)`` of the ray ``d = (x, y, 1)``,
@@ -50,6 +51,47 @@ def _vector(value: ArrayLike, name: str) -> NDArray[np.float64]:
 
 
 @dataclass(frozen=True, eq=False)
+class Gloss:
+    """Blinn-Phong highlight of a point lamp on a glossy (laminated, varnished) quad.
+
+    At a hit point with unit normal ``n``, unit directions ``l`` to the lamp and ``v`` to
+    the camera and half vector ``h = (l + v) / |l + v|``, the quad adds radiance
+    ``strength * (n . h)^shininess`` to its diffuse ``albedo * shade`` wherever both the
+    lamp and the camera are in front of it: a bright spot where the quad mirrors the lamp
+    into the camera, whatever the ink below (glare washes out black and white alike).
+    The highlight is not multiplied by the albedo: a clear coat reflects the lamp itself.
+
+    Attributes
+    ----------
+    strength : float
+        Highlight radiance at its peak (1 = full scale at gain 1), >= 0.
+    shininess : float
+        Blinn exponent, > 0: the larger, the smaller and sharper the spot.
+    lamp : ndarray, shape (3,)
+        World position of the lamp (metres).
+    bend : float
+        Tilt (radians, < pi/2) of the normal at the quad's edge midpoints, linear in the
+        texture coordinates: the normal field of a quad bent into a dome (a tag glued on a
+        curved back), so the highlight covers part of it rather than all or nothing. Only
+        the shading bends (normal mapping); the geometry, and so the truth, stays planar.
+    """
+
+    strength: float
+    shininess: float
+    lamp: NDArray[np.float64]
+    bend: float = 0.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "lamp", _vector(self.lamp, "lamp"))
+        if not (np.isfinite(self.strength) and self.strength >= 0.0):
+            raise GeometryError(f"gloss strength must be finite and >= 0, got {self.strength}")
+        if not (np.isfinite(self.shininess) and self.shininess > 0.0):
+            raise GeometryError(f"gloss shininess must be positive, got {self.shininess}")
+        if not 0.0 <= self.bend < np.pi / 2:
+            raise GeometryError(f"gloss bend must be in [0, pi/2) radians, got {self.bend}")
+
+
+@dataclass(frozen=True, eq=False)
 class Quad:
     """A planar textured parallelogram (world frame, metres).
 
@@ -71,6 +113,8 @@ class Quad:
         points to; from there the texture appears unmirrored (columns along ``axis_u``
         to the right when ``axis_v`` points down the screen). A tag's front is its
         printed face (tag-frame +z).
+    gloss : Gloss or None
+        Specular highlight of the front face (None: matte).
 
     Quads compare by identity.
     """
@@ -81,6 +125,7 @@ class Quad:
     texture: NDArray[np.float32]
     shade: float = 1.0
     two_sided: bool = True
+    gloss: Gloss | None = None
 
     def __post_init__(self) -> None:
         for name in ("origin", "axis_u", "axis_v"):
@@ -101,6 +146,8 @@ class Quad:
         cross = np.linalg.norm(np.cross(self.axis_u, self.axis_v))
         if lu == 0.0 or lv == 0.0 or cross < 1e-9 * lu * lv:
             raise GeometryError("quad axes must be non-zero and not parallel")
+        if self.gloss is not None and not isinstance(self.gloss, Gloss):
+            raise GeometryError("quad gloss must be a Gloss or None")
 
     @property
     def corners(self) -> NDArray[np.float64]:
@@ -206,6 +253,19 @@ def box_quads(
 
 
 @dataclass(frozen=True)
+class _CameraGloss:
+    """A :class:`Gloss` in one camera's frame: lamp position, front normal, unit axes."""
+
+    strength: float
+    shininess: float
+    tan_bend: float
+    lamp: NDArray[np.float64]
+    normal: NDArray[np.float64]
+    unit_u: NDArray[np.float64]
+    unit_v: NDArray[np.float64]
+
+
+@dataclass(frozen=True)
 class _Prepared:
     """A quad in one camera's frame, as linear forms of the ray ``d = (x, y, 1)``.
 
@@ -213,12 +273,14 @@ class _Prepared:
     ``h[6:9] . d`` are ``(2 a - 1) q`` and ``(2 b - 1) q`` for texture coordinates ``(a, b)``,
     so a hit in front lies on the quad iff both have magnitude ``<= q``. ``outline`` is
     the convex outline (k, 2) of its part beyond ``Z_NEAR_M`` in normalised coordinates.
+    ``gloss`` is the quad's :class:`Gloss` in the camera frame, or None.
     """
 
     h: tuple[float, ...]
     texture: NDArray[np.float32]
     shade: float
     outline: NDArray[np.float64]
+    gloss: _CameraGloss | None = None
 
 
 def _clip_near(corners: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -258,7 +320,13 @@ def _prepare(quad: Quad, camera: Camera) -> _Prepared | None:
     pa = n_o * gu - (gu @ o) * n
     pb = n_o * gv - (gv @ o) * n
     forms = np.concatenate([n, 2.0 * pa - n, 2.0 * pb - n]) / n_o
-    return _Prepared(tuple(forms.tolist()), quad.texture, quad.shade, xy)
+    gloss = None
+    if quad.gloss is not None:
+        g = quad.gloss
+        gloss = _CameraGloss(g.strength, g.shininess, float(np.tan(g.bend)),
+                             camera.R @ g.lamp + camera.t, camera.R @ quad.front_normal,
+                             u / np.linalg.norm(u), v / np.linalg.norm(v))
+    return _Prepared(tuple(forms.tolist()), quad.texture, quad.shade, xy, gloss)
 
 
 def _distortion_and_jacobian(
@@ -474,14 +542,46 @@ def _composite(
     inside &= np.greater(q, inv_depth, out=nearer)
     np.copyto(inv_depth, q, where=inside)
     tex = quad.texture
-    if tex.size == 1:
+    if tex.size == 1 and quad.gloss is None:
         np.copyto(colour, np.float32(tex[0, 0] * quad.shade), where=inside)
         return
     rows, cols = tex.shape
     q_in = q[inside]
-    i = ((tb[inside] / q_in + 1.0) * (rows / 2.0)).astype(np.intp)
-    j = ((ta[inside] / q_in + 1.0) * (cols / 2.0)).astype(np.intp)
-    colour[inside] = tex[np.minimum(i, rows - 1), np.minimum(j, cols - 1)] * np.float32(quad.shade)
+    sa, sb = ta[inside] / q_in, tb[inside] / q_in
+    i = ((sb + 1.0) * (rows / 2.0)).astype(np.intp)
+    j = ((sa + 1.0) * (cols / 2.0)).astype(np.intp)
+    value = tex[np.minimum(i, rows - 1), np.minimum(j, cols - 1)] * np.float32(quad.shade)
+    if quad.gloss is not None:
+        value += _highlight(quad.gloss, x[inside], y[inside], q_in, sa, sb)
+    colour[inside] = value
+
+
+def _highlight(
+    gloss: _CameraGloss,
+    x: NDArray[np.float32],
+    y: NDArray[np.float32],
+    q: NDArray[np.float32],
+    sa: NDArray[np.float32],
+    sb: NDArray[np.float32],
+) -> NDArray[np.float32]:
+    """Blinn-Phong radiance (N,) at hits of rays ``(x, y, 1)`` with inverse depth ``q``.
+
+    ``sa, sb`` are the texture coordinates ``2 a - 1, 2 b - 1`` in [-1, 1], along which
+    the normal tilts (``Gloss.bend``).
+    """
+    point = np.stack([x, y, np.ones_like(x)]) / q  # (3, N), camera frame
+    normal = gloss.normal[:, None] + gloss.tan_bend * (
+        gloss.unit_u[:, None] * sa + gloss.unit_v[:, None] * sb)
+    normal /= np.linalg.norm(normal, axis=0)
+    view = -point / np.linalg.norm(point, axis=0)
+    light = gloss.lamp[:, None] - point
+    light /= np.linalg.norm(light, axis=0)
+    half = view + light
+    half /= np.linalg.norm(half, axis=0)
+    cos_h = np.sum(normal * half, axis=0)
+    lit = (np.sum(normal * light, axis=0) > 0.0) & (np.sum(normal * view, axis=0) > 0.0)
+    return np.where(lit, gloss.strength * np.maximum(cos_h, 0.0) ** gloss.shininess,
+                    0.0).astype(np.float32)
 
 
 class Renderer:
@@ -736,13 +836,14 @@ def finish(
     gain: float = 1.0,
     lighting_gradient: ArrayLike | None = None,
     bit_depth: int = 8,
+    blur_sigma: float = 0.0,
 ) -> NDArray[np.unsignedinteger]:
     """Grey levels a camera records for a radiance image.
 
     Parameters
     ----------
     radiance : array_like, shape (H, W)
-        Radiance, 1 = full scale.
+        Radiance, 1 = full scale (highlights may exceed it: the sensor clips them).
     rng : numpy.random.Generator
         Source of the sensor noise.
     noise_sigma : float
@@ -755,11 +856,14 @@ def finish(
         Smooth multiplicative field (uneven light).
     bit_depth : int
         1 to 16; uint8 output up to 8 bits, uint16 above.
+    blur_sigma : float
+        Defocus: standard deviation (px) of a Gaussian blur of the radiance, before it
+        is recorded (so a blurred highlight still saturates), >= 0.
 
     Returns
     -------
     ndarray, shape (H, W)
-        ``round(clip(radiance * gain * field * vignetting * (2^bits - 1) + noise))``.
+        ``round(clip(blur(radiance) * gain * field * vignetting * (2^bits - 1) + noise))``.
     """
     image = np.asarray(radiance, dtype=float)
     if image.ndim != 2:
@@ -768,7 +872,11 @@ def finish(
         raise InputError(f"bit_depth must be in 1..16, got {bit_depth}")
     if noise_sigma < 0.0:
         raise InputError(f"noise_sigma must be >= 0, got {noise_sigma}")
+    if not (np.isfinite(blur_sigma) and blur_sigma >= 0.0):
+        raise InputError(f"blur_sigma must be finite and >= 0, got {blur_sigma}")
     levels = 2**bit_depth - 1
+    if blur_sigma:
+        image = ndimage.gaussian_filter(image, blur_sigma, mode="nearest")
     image = image * (gain * levels)
     if lighting_gradient is not None:
         field = np.asarray(lighting_gradient, dtype=float)
