@@ -14,6 +14,7 @@ import numpy as np
 
 from gaptrack.errors import ConfigError
 from gaptrack.geometry.camera import Camera
+from gaptrack.synth.hazards import Hazards
 from gaptrack.template.model import PRESETS as TEMPLATE_PRESETS
 from gaptrack.template.model import TemplateBody
 
@@ -43,7 +44,11 @@ class BodySpec:
 
 @dataclass(frozen=True)
 class StudioPreset:
-    """Everything that fixes a preset's scenes apart from the per-trial choices."""
+    """Everything that fixes a preset's scenes apart from the per-trial choices.
+
+    ``hazards`` are the footage conditions its sessions are rendered with by default
+    (:class:`gaptrack.synth.hazards.Hazards`; the render settings may override them).
+    """
 
     name: str
     body: BodySpec
@@ -64,6 +69,7 @@ class StudioPreset:
     distortion: tuple[float, float, float, float, float] = (-0.08, 0.02, 0.0, 0.0, 0.0)
     lateral_distortion: tuple[float, float, float, float, float] = (0.05, 0.0, 0.0, 0.0, 0.0)
     grid: str = "lego-grid-animal"
+    hazards: Hazards = field(default_factory=Hazards.none)
     extra: dict = field(default_factory=dict)
 
     @property

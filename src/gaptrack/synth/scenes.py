@@ -7,15 +7,16 @@ the gap on the track centreline at surface height, x toward the far side, z up.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
 
 from gaptrack.calibration.objects import CalibrationObject
 from gaptrack.geometry.rotations import euler_to_matrix
-from gaptrack.synth.presets import BodySpec, StudioPreset
-from gaptrack.synth.render import Quad, box_quads, tag_quad
+from gaptrack.synth.hazards import Hazards
+from gaptrack.synth.presets import StudioPreset
+from gaptrack.synth.render import Gloss, Quad, box_quads, tag_quad
 from gaptrack.tags.placement import TagPlacement
 
 LIGHT = (0.3, 0.2, 1.0)
@@ -24,6 +25,9 @@ LIGHT = (0.3, 0.2, 1.0)
 _TABLE_ALBEDO = 0.3
 PAPER_WHITE, INK_BLACK = 0.92, 0.06
 """Albedo of printed tags: office paper and laser-printer toner."""
+
+ANTENNA_ALBEDO = 0.08
+"""Albedo of the hazard antenna (dark brown cuticle)."""
 
 
 def _paper(albedo: float, size: int, rng: np.random.Generator, contrast: float = 0.04):
@@ -50,6 +54,16 @@ def _printed(quad: Quad) -> Quad:
 def _shade(normal, ambient: float = 0.35) -> float:
     light = np.asarray(LIGHT) / np.linalg.norm(LIGHT)
     return ambient + (1 - ambient) * max(0.0, float(np.dot(normal, light)))
+
+
+FLAT_WHITE = PAPER_WHITE * _shade((0.0, 0.0, 1.0))
+"""Radiance of paper white lying flat under the lamps: what ``Hazards.white_level`` sets."""
+
+
+def lamp_position(preset: StudioPreset) -> NDArray[np.float64]:
+    """The dorsal lamp as a point (for highlights): along ``LIGHT`` from the track origin,
+    as far as the cameras are."""
+    return preset.camera_distance_m * np.asarray(LIGHT) / np.linalg.norm(LIGHT)
 
 
 def track_quads(preset: StudioPreset, gap_length_m: float, *, seed: int = 0) -> list[Quad]:
@@ -90,14 +104,48 @@ def _backdrop(reach: float, depth: float) -> Quad:
                 False)
 
 
-def body_quads(body: BodySpec, R: NDArray, com: NDArray) -> list[Quad]:
-    """The body box and its dorsal tag at pose ``(R, com)`` (body to track frame)."""
+def body_quads(preset: StudioPreset, R: NDArray, com: NDArray, *,
+               hazards: Hazards | None = None, stride_phase: float = 0.0) -> list[Quad]:
+    """The body box, its dorsal tag and any hazard antenna at pose ``(R, com)``.
+
+    ``(R, com)`` is the body-to-track pose; ``hazards`` default to the preset's. The tag
+    is the last quad, or the one before the antenna (``hazards.antenna``), whose angle
+    follows ``stride_phase`` (radians, :func:`antenna_quad`).
+    """
+    body = preset.body
+    hz = preset.hazards if hazards is None else hazards
+    albedo = body.albedo if hz.body_albedo is None else hz.body_albedo
     quads = box_quads(com, [body.length_m, body.width_m, body.thickness_m], R=R,
-                      albedo=body.albedo, light_dir=LIGHT)
+                      albedo=albedo, light_dir=LIGHT)
     tag_centre = com + R @ np.asarray(body.tag_offset_m)
-    quads.append(_printed(tag_quad(body.tag_id, body.tag_size_m, R, tag_centre,
-                                   shade=_shade(R[:, 2]))))
+    tag = _printed(tag_quad(body.tag_id, body.tag_size_m, R, tag_centre,
+                            margin_cells=hz.tag_margin_cells, shade=_shade(R[:, 2])))
+    if hz.specular > 0.0:
+        tag = replace(tag, gloss=Gloss(hz.specular * PAPER_WHITE, hz.shininess,
+                                       lamp_position(preset), np.radians(hz.bend_deg)))
+    quads.append(tag)
+    if hz.antenna:
+        quads.append(antenna_quad(preset, R, com, stride_phase))
     return quads
+
+
+def antenna_quad(preset: StudioPreset, R: NDArray, com: NDArray, stride_phase: float) -> Quad:
+    """A thin dark bar hinged at the head, swinging over the front of the tag.
+
+    In the body frame it starts at the head ``(length / 2, 0)``, 3 % of a tag side above
+    the tag plane, runs back at ``135 + 40 sin(stride_phase)`` degrees from +x for 0.8
+    body lengths and is 5 % of a tag side wide: it crosses the tag's front-left corner
+    for about a third of the stride (the animal; a fifth for the robot's larger body).
+    """
+    body = preset.body
+    psi = np.radians(135.0 + 40.0 * np.sin(stride_phase))
+    along = np.array([np.cos(psi), np.sin(psi), 0.0])
+    across = np.array([-np.sin(psi), np.cos(psi), 0.0])
+    width = 0.05 * body.tag_size_m
+    hinge = np.array([body.length_m / 2, 0.0, body.tag_offset_m[2] + 0.03 * body.tag_size_m])
+    origin = com + R @ (hinge - width / 2 * across)
+    return Quad(origin, 0.8 * body.length_m * R @ along, width * R @ across,
+                np.full((1, 1), ANTENNA_ALBEDO), _shade(R[:, 2]), True)
 
 
 @dataclass(frozen=True)

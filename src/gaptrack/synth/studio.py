@@ -7,6 +7,7 @@
     OUT/calibration/object.toml          the grid's definition (copied)
     OUT/truth/cameras.parquet            true cameras (track frame)
     OUT/truth/calibration_corners.parquet  true grid-tag corners per camera
+    OUT/truth/render.toml                render settings and hazards used
     OUT/trials/<trial>/<camera>.mp4      one video per camera
     OUT/trials/<trial>/truth/{trial,body,tags,corners}.parquet
 
@@ -16,8 +17,9 @@ Every file is written atomically; existing sessions are only replaced with ``for
 from __future__ import annotations
 
 import shutil
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import ExitStack
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -32,9 +34,11 @@ from gaptrack.io.atomic import write_atomic
 from gaptrack.io.cameras import write_cameras
 from gaptrack.io.media import VideoWriter
 from gaptrack.io.tables import TRUTH_BODY, TRUTH_CORNERS, TRUTH_TAGS, TRUTH_TRIAL, write_table
+from gaptrack.synth.hazards import Hazards
 from gaptrack.synth.presets import StudioPreset
-from gaptrack.synth.render import Renderer, finish
+from gaptrack.synth.render import Quad, Renderer, finish
 from gaptrack.synth.scenes import (
+    FLAT_WHITE,
     Placement,
     body_quads,
     calibration_object_quads,
@@ -45,7 +49,6 @@ from gaptrack.tags.codebook import TAG_CORNERS
 
 Progress = Callable[[str, int, int], None]
 """Callback ``progress(task, done, total)`` for long renders."""
-
 
 
 @dataclass(frozen=True)
@@ -64,9 +67,12 @@ class RenderSettings:
     vignetting : float
         Fractional darkening at the image corners.
     gain : float
-        Exposure multiplier on radiance.
+        Exposure multiplier on radiance (``hazards.white_level``, when set, replaces it).
     seed : int
         Seed of every random choice (noise, textures).
+    hazards : Hazards or None
+        Footage hazards (:mod:`gaptrack.synth.hazards`); None: the preset's. The
+        calibration images share the cameras' exposure and focus (white level, blur).
     """
 
     supersample: int = 3
@@ -75,6 +81,18 @@ class RenderSettings:
     vignetting: float = 0.25
     gain: float = 1.0
     seed: int = 0
+    hazards: Hazards | None = None
+
+    def resolved(self, preset: StudioPreset | None = None) -> RenderSettings:
+        """These settings with ``hazards`` filled in: the preset's (no preset: none)."""
+        if self.hazards is not None:
+            return self
+        return replace(self, hazards=Hazards.none() if preset is None else preset.hazards)
+
+    @property
+    def effective_gain(self) -> float:
+        """The exposure gain used: from ``hazards.white_level`` if set, else ``gain``."""
+        return (self.hazards or Hazards.none()).gain(FLAT_WHITE, self.gain)
 
 
 def quaternion(R: NDArray) -> NDArray:
@@ -93,14 +111,19 @@ def project_tag(camera: Camera, R: NDArray, centre: NDArray, size: float) -> NDA
 
 
 def _visible(renderer: Renderer, R: NDArray, centre: NDArray, size: float,
-             uv: NDArray) -> bool:
+             uv: NDArray, extra: Sequence[Quad] = ()) -> bool:
+    """Whether all four corners are in the image, face the camera and are unoccluded.
+
+    ``extra`` are moving occluders (the body, an antenna); the tag's own quad may be
+    among them (its corners lie on it, within the occlusion tolerance).
+    """
     cam = renderer.camera
     inside = bool(np.all((uv[:4, 0] >= 0) & (uv[:4, 0] <= cam.width - 1)
                          & (uv[:4, 1] >= 0) & (uv[:4, 1] <= cam.height - 1)))
     if not inside or np.dot(R[:, 2], cam.centre - centre) <= 0:
         return False
     world = centre + (TAG_CORNERS * size) @ R.T
-    return not bool(renderer.occluded(world).any())
+    return not bool(renderer.occluded(world, extra=extra).any())
 
 
 def _shutter_times(motion: Motion, t: float, cameras: Sequence[Camera], preset: StudioPreset,
@@ -132,47 +155,85 @@ def truth_body_frame(motion: Motion, times: NDArray) -> pd.DataFrame:
     })
 
 
+class TrialRender:
+    """One trial rendered frame by frame in memory: its motion, truth and camera images.
+
+    Videos (:func:`render_trial`) and in-memory benchmark frames
+    (:func:`gaptrack.synth.benchset.trial_frames`) both come from :meth:`frames`.
+
+    Attributes
+    ----------
+    motion : Motion
+    times : ndarray, shape (F,)
+        Frame times (s).
+    R, com : ndarray, shapes (F, 3, 3) and (F, 3)
+        Body pose at each frame time.
+    tag_centres : ndarray, shape (F, 3)
+    hazards : Hazards
+        The hazards rendered (the settings', else the preset's).
+    """
+
+    def __init__(self, preset: StudioPreset, spec: TrialSpec, cameras: Sequence[Camera],
+                 settings: RenderSettings):
+        self.preset, self.spec = preset, spec
+        self.settings = settings.resolved(preset)
+        self.hazards: Hazards = self.settings.hazards
+        self.motion = simulate_motion(spec, preset)
+        self.times = np.arange(spec.n_frames) / preset.fps
+        self.R, self.com = self.motion.pose(self.times)
+        self.tag_centres = self.com + self.R @ np.asarray(preset.body.tag_offset_m)
+        static = track_quads(preset, spec.gap_length_m, seed=settings.seed)
+        self._renderers = [Renderer(c, static, supersample=settings.supersample)
+                           for c in cameras]
+        self._rng = np.random.default_rng(settings.seed + 1)
+
+    def _body(self, R: NDArray, com: NDArray, t: float) -> list[Quad]:
+        phase = 2 * np.pi * self.preset.stride_hz * t + self.spec.phase
+        return body_quads(self.preset, R, com, hazards=self.hazards, stride_phase=phase)
+
+    def frames(self) -> Iterator[tuple[list[NDArray[np.uint8]], list[dict]]]:
+        """Per frame: one uint8 image per camera and the frame's ``truth_corners`` rows."""
+        s, body = self.settings, self.preset.body
+        cameras = [r.camera for r in self._renderers]
+        for k, t in enumerate(self.times):
+            times = _shutter_times(self.motion, t, cameras, self.preset, s.max_shutter_samples)
+            R_s, com_s = self.motion.pose(times)
+            dynamic = [self._body(R_s[j], com_s[j], times[j]) for j in range(len(times))]
+            at_frame = self._body(self.R[k], self.com[k], t)
+            images, rows = [], []
+            for renderer in self._renderers:
+                images.append(finish(renderer.render(dynamic), rng=self._rng,
+                                     noise_sigma=s.noise_sigma, vignetting=s.vignetting,
+                                     gain=s.effective_gain,
+                                     blur_sigma=self.hazards.blur_sigma_px))
+                uv = project_tag(renderer.camera, self.R[k], self.tag_centres[k],
+                                 body.tag_size_m)
+                visible = _visible(renderer, self.R[k], self.tag_centres[k], body.tag_size_m,
+                                   uv, at_frame)
+                rows.append(_corner_row(renderer.camera.name, k, body.tag_id, uv, visible))
+            yield images, rows
+
+
 def render_trial(preset: StudioPreset, spec: TrialSpec, out: Path, name: str,
                  cameras: Sequence[Camera], settings: RenderSettings,
                  progress: Progress | None = None, force: bool = False) -> Motion:
-    """Render one trial's videos (one per camera) and write its ground truth."""
-    motion = simulate_motion(spec, preset)
-    body = preset.body
-    static = track_quads(preset, spec.gap_length_m, seed=settings.seed)
-    renderers = [Renderer(c, static, supersample=settings.supersample) for c in cameras]
-    rng = np.random.default_rng(settings.seed + 1)
-    frame_times = np.arange(spec.n_frames) / preset.fps
-    R_all, com_all = motion.pose(frame_times)
-    tag_centres = com_all + R_all @ np.asarray(body.tag_offset_m)
+    """Render one trial's videos (one per camera, H.264 at ``hazards.crf``) and its truth."""
+    trial = TrialRender(preset, spec, cameras, settings)
     corner_rows = []
-    writers = [VideoWriter(out / f"{c.name}.mp4", preset.fps, (c.width, c.height), force=force)
-               for c in cameras]
-    for w in writers:
-        w.__enter__()
-    try:
-        for k, t in enumerate(frame_times):
-            times = _shutter_times(motion, t, cameras, preset, settings.max_shutter_samples)
-            R_s, com_s = motion.pose(times)
-            dynamic = [body_quads(body, R_s[j], com_s[j]) for j in range(len(times))]
-            for renderer, writer in zip(renderers, writers, strict=True):
-                radiance = renderer.render(dynamic)
-                writer.write(finish(radiance, rng=rng, noise_sigma=settings.noise_sigma,
-                                    vignetting=settings.vignetting, gain=settings.gain))
-                uv = project_tag(renderer.camera, R_all[k], tag_centres[k], body.tag_size_m)
-                corner_rows.append(_corner_row(renderer.camera.name, k, body.tag_id, uv,
-                                               _visible(renderer, R_all[k], tag_centres[k],
-                                                        body.tag_size_m, uv)))
+    with ExitStack() as stack:
+        writers = [stack.enter_context(VideoWriter(out / f"{c.name}.mp4", preset.fps,
+                                                   (c.width, c.height), crf=trial.hazards.crf,
+                                                   force=force))
+                   for c in cameras]
+        for k, (images, rows) in enumerate(trial.frames()):
+            for writer, image in zip(writers, images, strict=True):
+                writer.write(image)
+            corner_rows.extend(rows)
             if progress:
                 progress(name, k + 1, spec.n_frames)
-    except BaseException as err:
-        for w in writers:
-            w.__exit__(type(err), err, None)
-        raise
-    for w in writers:
-        w.__exit__(None, None, None)
-    _write_trial_truth(out / "truth", name, preset, spec, motion, frame_times, R_all, com_all,
-                       tag_centres, corner_rows, force)
-    return motion
+    _write_trial_truth(out / "truth", name, preset, spec, trial.motion, trial.times, trial.R,
+                       trial.com, trial.tag_centres, corner_rows, force)
+    return trial.motion
 
 
 def _corner_row(camera: str, frame: int, tag_id: int, uv: NDArray, visible: bool) -> dict:
@@ -225,17 +286,20 @@ def render_calibration(obj: CalibrationObject, placement: Placement, cameras: Se
     """Render the calibration object in every camera; returns its true corner table.
 
     Corner rows are in the object's own frame convention: ``tag_id`` and the projected
-    corners of each object tag, with visibility.
+    corners of each object tag, with visibility. Of the hazards, the exposure
+    (``white_level``) and the defocus blur apply: the grid is printed, matte and clear.
     """
     import cv2
 
+    settings = settings.resolved()
     rng = np.random.default_rng(settings.seed + 2)
     quads = calibration_object_quads(obj, placement)
     rows = []
     for cam in cameras:
         renderer = Renderer(cam, quads, supersample=settings.supersample)
         image = finish(renderer.static_image, rng=rng, noise_sigma=settings.noise_sigma,
-                       vignetting=settings.vignetting, gain=settings.gain)
+                       vignetting=settings.vignetting, gain=settings.effective_gain,
+                       blur_sigma=settings.hazards.blur_sigma_px)
         write_atomic(out / f"{cam.name}.png", lambda p, im=image: _imwrite(cv2, p, im),
                      force=force)
         for tag in obj.tags:
@@ -258,9 +322,9 @@ def simulate_session(preset: StudioPreset, trials: Sequence[tuple[str, TrialSpec
     """Write a complete studio session (see the module docstring); returns ``out``.
 
     With ``jobs > 1`` trials render in that many worker processes (progress is then
-    reported per finished trial).
+    reported per finished trial). The hazards are the settings', else the preset's.
     """
-    settings = settings or RenderSettings()
+    settings = (settings or RenderSettings()).resolved(preset)
     out = Path(out)
     config = out / "session.toml"
     if config.exists() and not force:
@@ -277,6 +341,8 @@ def simulate_session(preset: StudioPreset, trials: Sequence[tuple[str, TrialSpec
                                      force=True)
     write_cameras(cameras, out / "truth" / "cameras.parquet")
     write_table(calib_truth, out / "truth" / "calibration_corners.parquet", TRUTH_CORNERS)
+    write_atomic(out / "truth" / "render.toml",
+                 lambda p: p.write_text(render_toml(preset, settings)), force=True)
     if jobs <= 1:
         for name, spec in trials:
             render_trial(preset, spec, out / "trials" / name, name, cameras, settings,
@@ -296,6 +362,17 @@ def simulate_session(preset: StudioPreset, trials: Sequence[tuple[str, TrialSpec
     write_atomic(config, lambda p: p.write_text(_session_toml(preset, trials, cameras,
                                                                placement)), force=True)
     return out
+
+
+def render_toml(preset: StudioPreset, settings: RenderSettings) -> str:
+    """``truth/render.toml``: the preset, render settings and hazards of a session."""
+    settings = settings.resolved(preset)
+    lines = ["# Render settings of a studio session (gaptrack.synth.studio.RenderSettings).",
+             "[render]", f'preset = "{preset.name}"', f"supersample = {settings.supersample}",
+             f"max_shutter_samples = {settings.max_shutter_samples}",
+             f"noise_sigma = {settings.noise_sigma!r}", f"vignetting = {settings.vignetting!r}",
+             f"gain = {settings.effective_gain!r}", f"seed = {settings.seed}", ""]
+    return "\n".join(lines) + "\n" + settings.hazards.to_toml()
 
 
 def body_toml(preset: StudioPreset) -> list[str]:
@@ -337,5 +414,5 @@ def _session_toml(preset: StudioPreset, trials, cameras, placement: Placement) -
     return "\n".join(lines)
 
 
-__all__ = ["RenderSettings", "render_calibration", "render_trial",
-           "simulate_session"]
+__all__ = ["RenderSettings", "TrialRender", "render_calibration", "render_toml",
+           "render_trial", "simulate_session"]
