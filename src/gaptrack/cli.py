@@ -206,11 +206,35 @@ def simulate(
     supersample: Annotated[int, typer.Option(help="Antialiasing samples per pixel axis.")] = 3,
     seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
     jobs: Annotated[int, typer.Option(help="Trials rendered in parallel.")] = 1,
+    hazards: Annotated[
+        str | None,
+        typer.Option(help="Footage hazards: none or realistic (default: the preset's)."),
+    ] = None,
+    tag_margin: Annotated[
+        int | None, typer.Option(help="White cells around the body tag; 0: cut at its border.")
+    ] = None,
+    body_albedo: Annotated[float | None, typer.Option(help="Body albedo (0-1).")] = None,
+    white_level: Annotated[
+        float | None, typer.Option(help="Grey level of paper white (exposure, 8-bit).")
+    ] = None,
+    blur_sigma: Annotated[float | None, typer.Option(help="Defocus blur sigma, px.")] = None,
+    specular: Annotated[
+        float | None, typer.Option(help="Tag highlight strength, in paper whites.")
+    ] = None,
+    antenna: Annotated[
+        bool | None,
+        typer.Option("--antenna/--no-antenna", help="An antenna swinging over the tag."),
+    ] = None,
+    crf: Annotated[int | None, typer.Option(help="H.264 quality of the videos (0-51).")] = None,
     force: Annotated[bool, typer.Option("--force", help="Overwrite an existing session.")] = False,
 ) -> None:
-    """Render a synthetic session: calibration images, trial videos, truth and a config."""
+    """Render a synthetic session: calibration images, trial videos, truth and a config.
+
+    --hazards and the options after it set the hazards of real footage (docs/studio.md).
+    """
     import numpy as np
 
+    from gaptrack.synth.hazards import Hazards
     from gaptrack.synth.presets import preset as get_preset
     from gaptrack.synth.studio import RenderSettings, simulate_session
     from gaptrack.synth.trial import TrialSpec
@@ -225,7 +249,12 @@ def simulate(
         spec = TrialSpec(gap * b, speed, np.radians(pitch_deg), np.radians(heading_deg),
                          n_frames=frames, phase=0.9 * k)
         trials.append((f"{studio.name}-{name}", spec))
-    settings = RenderSettings(supersample=supersample, noise_sigma=noise, seed=seed)
+    base = studio.hazards if hazards is None else Hazards.named(hazards)
+    chosen = base.override(tag_margin_cells=tag_margin, body_albedo=body_albedo,
+                           white_level=white_level, blur_sigma_px=blur_sigma,
+                           specular=specular, antenna=antenna, crf=crf)
+    settings = RenderSettings(supersample=supersample, noise_sigma=noise, seed=seed,
+                              hazards=chosen)
     bar = _progress_bar("rendering")[0]
     task = bar.task_ids[0]
 
