@@ -223,6 +223,9 @@ def _local_sigma(small: NDArray[np.uint8], mean: NDArray[np.uint8]) -> float:
     return 1.4826 * mad
 
 
+_COARSE = 4  # the coarsest search scale, for tags of 48 px and more
+
+
 def _search_scale(min_side_px: float) -> int:
     """Downscaling factor (1, 2 or 4) of the candidate search for tags >= min_side_px."""
     scale = 1
@@ -730,7 +733,18 @@ def _search(
     dark, bright, c_offset = _binarise(
         _search_image(grey, scale), threshold, None if levels is None else levels.c_offset, sigma
     )
-    return *_candidates(dark, bright, scale, min_side_px), _Levels(sigma, c_offset)
+    quads, white = _candidates(dark, bright, scale, min_side_px)
+    if scale < _COARSE and min(grey.shape) >= 16 * _COARSE:
+        # large tags again at the coarsest scale: at full resolution their rings are far
+        # wider than the neighbourhood, and the bands along the rings' edges may break
+        dark, bright, _ = _binarise(_search_image(grey, _COARSE), threshold, c_offset, sigma)
+        coarse, coarse_white = _candidates(dark, bright, _COARSE, 12.0 * _COARSE)
+        # a candidate of the same kind found at full resolution is the better one
+        new = np.where(coarse_white, _far_from(coarse, quads[white]),
+                       _far_from(coarse, quads[~white]))
+        quads = np.concatenate([quads, coarse[new]])
+        white = np.concatenate([white, coarse_white[new]])
+    return quads, white, _Levels(sigma, c_offset)
 
 
 def _verify(
