@@ -192,7 +192,10 @@ class TrialRender:
         return body_quads(self.preset, R, com, hazards=self.hazards, stride_phase=phase)
 
     def frames(self) -> Iterator[tuple[list[NDArray[np.uint8]], list[dict]]]:
-        """Per frame: one uint8 image per camera and the frame's ``truth_corners`` rows."""
+        """Per frame: one uint8 image per camera and the frame's ``truth_corners`` rows.
+
+        Iterate once: the sensor noise continues from one pass to the next.
+        """
         s, body = self.settings, self.preset.body
         cameras = [r.camera for r in self._renderers]
         for k, t in enumerate(self.times):
