@@ -28,16 +28,18 @@ def grid_session(tmp_path_factory):
                    c.height) for c in ANIMAL.cameras()]
     obj = load_object(ANIMAL.grid)
     placement = grid_placement(obj, ANIMAL)
-    render_calibration(obj, placement, cams, out, RenderSettings(supersample=3,
-                                                                 noise_sigma=2.0))
+    corners = render_calibration(obj, placement, cams, out, RenderSettings(supersample=3,
+                                                                           noise_sigma=2.0))
+    hidden = {c: set(corners.tag_id[(corners.camera == c) & ~corners.visible].tolist())
+              for c in K1}
     # the true cameras in the grid's frame: X_track = X_grid + p
     truth = {c.name: Camera(c.name, c.K, c.dist, c.R, c.t + c.R @ placement.p, c.width,
                             c.height) for c in cams}
-    return out, obj, truth
+    return out, obj, truth, hidden
 
 
 def test_grid_calibration_meets_accuracy(grid_session):
-    out, obj, truth = grid_session
+    out, obj, truth, hidden = grid_session
     cals = calibrate_images(obj, {n: out / f"{n}.png" for n in truth})
     lo, hi = obj.points.min(axis=0), obj.points.max(axis=0)
     inside = np.random.default_rng(0).uniform(lo, hi, (500, 3))
@@ -46,14 +48,16 @@ def test_grid_calibration_meets_accuracy(grid_session):
         assert cal.rmse_px <= 0.15
         assert np.linalg.norm(cal.camera.centre - true.centre) < 1e-3
         assert abs(cal.camera.K[0, 0] / true.K[0, 0] - 1) < 0.002
-        assert len(cal.outliers) == 0
+        # the only points flagged are corners of tags partly hidden behind a brick
+        flagged = {int(cal.labels[i].split(":")[0]) for i in cal.outliers}
+        assert flagged <= hidden[cal.camera.name]
         # the whole model (distortion included) predicts where points of the volume land
         shift = np.linalg.norm(cal.camera.project(inside) - true.project(inside), axis=1)
         assert np.nanmax(shift) < 0.25
 
 
 def test_cli_images_writes_table_and_json(grid_session, tmp_path):
-    out, _, truth = grid_session
+    out, _, truth, _ = grid_session
     target = tmp_path / "calibration.parquet"
     args = ["calibrate", *[str(out / f"{n}.png") for n in truth], "--object",
             "lego-grid-animal", "-o", str(target), "--json"]
@@ -122,7 +126,7 @@ def test_calibration_from_a_short_video(grid_session, tmp_path):
 
     from gaptrack.io.media import VideoWriter
 
-    out, obj, truth = grid_session
+    out, obj, truth, _ = grid_session
     image = cv2.imread(str(out / "dorsal1.png"), cv2.IMREAD_GRAYSCALE)
     rng = np.random.default_rng(0)
     video = tmp_path / "dorsal1.mp4"

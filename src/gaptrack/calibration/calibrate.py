@@ -101,10 +101,16 @@ class CameraCalibration:
         return [(self.labels[i], float(err[i])) for i in order if np.isfinite(err[i])]
 
 
+DETECTED_OUTLIER_PX = 0.5
+"""Smallest residual flagged for detected tag corners, px. The detector places corners
+within about 0.1 px; a corner half a pixel off its camera's fit belongs to a tag partly
+hidden behind a brick, whose visible edge is the brick's."""
+
+
 def calibrate_camera(name: str, xyz: NDArray, uv: NDArray, *, width: int, height: int,
                      estimate_distortion: bool, labels: Sequence[str] | None = None,
                      distortion_terms: Sequence[str] = DISTORTION_TERMS,
-                     source: str = "points") -> CameraCalibration:
+                     source: str = "points", outlier_min_px: float = 1.0) -> CameraCalibration:
     """Linear DLT then robust nonlinear refinement of one camera.
 
     Parameters
@@ -113,12 +119,16 @@ def calibrate_camera(name: str, xyz: NDArray, uv: NDArray, *, width: int, height
         Object points (m); NaN rows are ignored.
     uv : ndarray, shape (N, 2)
         Observed pixels; NaN where unseen. At least 6 finite, non-coplanar pairs.
+    outlier_min_px : float
+        Smallest residual flagged as an outlier (beyond 5 robust sigmas): 1 px for
+        digitised clicks, less for detected tag corners (``DETECTED_OUTLIER_PX``).
     """
     labels = list(labels) if labels is not None else [str(i) for i in range(len(xyz))]
     fit = fit_dlt(xyz, uv)
     result = refine(fit, xyz, uv, width=width, height=height,
                     estimate_distortion=estimate_distortion, robust=True,
-                    distortion_terms=distortion_terms, name=name)
+                    distortion_terms=distortion_terms, name=name,
+                    outlier_min_px=outlier_min_px)
     return CameraCalibration(result.camera, dlt_from_camera(result.camera), labels,
                              result.residuals_px, result.rmse_px, result.n_points,
                              result.outliers, result.condition_number, source)
@@ -240,7 +250,8 @@ def calibrate_images(obj: CalibrationObject, images: Mapping[str, str | Path], *
                                         height=image.shape[0],
                                         estimate_distortion=estimate_distortion,
                                         labels=labels, distortion_terms=distortion_terms,
-                                        source="images"))
+                                        source="images",
+                                        outlier_min_px=DETECTED_OUTLIER_PX))
         except GeometryError as err:
             raise GeometryError(f"camera {name}: {err.message}", path=path,
                                 hint=err.hint) from err

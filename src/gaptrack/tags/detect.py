@@ -496,7 +496,13 @@ _RING_SPREAD = np.broadcast_to(
     _RING_BASE.shape).copy()
 _PROFILE_MID = 0.5 * (_PROFILE_U[1:] + _PROFILE_U[:-1])
 _RISING = np.array([1.0, -1.0, 1.0])[:, None]  # each edge's sign of change outward
-_CODE_ROW = _ALONG - 2.5 * _SIDE_OUT[:, None, :]  # centres of the outer code cells (4, K, 2)
+# an outer edge counts where the surround lies this fraction of the ring's contrast above
+# the black ring (a white margin, or ground brighter than the ring)
+_LIT = 0.5
+# centres of the cells beside each sample point, shape (4, K, 4, 2): outside the tag, in
+# the black ring, the white ring and the outer code cells
+_CELL_ROWS = (_ALONG[:, :, None, :] + np.array([0.5, -0.5, -1.5, -2.5])[None, None, :, None]
+              * _SIDE_OUT[:, None, None, :])
 # inner edges are used only half a cell or more from the white square's corners, where
 # the perpendicular edge of the next side does not reach into their profiles
 _AWAY_FROM_CORNERS = np.abs(TAG_CELLS * _EDGE_T - TAG_CELLS / 2) <= TAG_CELLS / 2 - 1.5
@@ -521,7 +527,9 @@ def _ring_edge_points(
       no neighbouring edge on either side: ``half * r_1``.
 
     Points next to a code cell that is neither clearly black nor white, or within
-    half a cell of the white square's corners, get no weight there.
+    half a cell of the white square's corners, get no weight there. A dark surround is
+    trusted only on three sides or more, as on a body; elsewhere the black ring's centre
+    line is used throughout.
     """
     hom = _homographies(q)
     cell_px = _side_lengths(q).mean(1) / TAG_CELLS  # (N,)
@@ -531,13 +539,19 @@ def _ring_edge_points(
     lobe = np.clip(np.diff(prof, axis=-1) * _RISING, 0.0, None)  # (N, 4, K, E, M-1)
     rel = (lobe @ _PROFILE_MID) / np.maximum(lobe.sum(-1), 1e-6)  # (N, 4, K, E)
     peak = lobe.max(-1)  # (N, 4, K, E)
-    # the inner edge's levels: white ring and black ring, per side
-    white = _median16(prof[..., 1, 0])
-    black = _median16(prof[..., 1, -1])
-    contrast = white - black  # (N, 4, 1)
-    lit = (prof[..., 0, -1] - prof[..., 0, 0]) >= 0.5 * contrast  # (N, 4, K)
-    code = (_sample(grey, _apply(hom, _CODE_ROW[None])) - black) / np.maximum(contrast, 1e-6)
+    # cell centres beside each point: surround, black ring, white ring, code, whose
+    # levels hold even while the quad is still off by part of a cell
+    surround, ring, white, code = np.moveaxis(_sample(grey, _apply(hom, _CELL_ROWS[None])), -1, 0)
+    black = _median16(ring)
+    contrast = np.maximum(_median16(white) - black, 1e-6)  # (N, 4, 1)
+    lit = surround - black >= _LIT * contrast  # (N, 4, K)
+    code = (code - black) / contrast
     code_black, code_white = code < 0.25, code > 0.75
+    # a dark surround is trusted only around (nearly) the whole tag, as on a body; on a
+    # tag with a bright surround, a dark side is a cover or a misplaced profile, and the
+    # two black-ring edges count there as elsewhere (their weight is the weaker lobe)
+    on_body = ((~lit).mean(-1) > 0.5).sum(-1) >= 3  # (N,)
+    lit = lit | ~on_body[:, None, None]
     shift = np.where(lit, 0.5 * (rel[..., 0] + rel[..., 1]),
                      np.where(code_black, 0.5 * (rel[..., 1] + rel[..., 2]), rel[..., 1]))
     weight = np.where(lit, np.minimum(peak[..., 0], peak[..., 1]),
@@ -783,11 +797,36 @@ def _verify(
     if refine and len(squares):
         squares, ok = _refine(grey, squares, np.ones(len(squares), dtype=bool))
         squares = squares[ok]
+    # a tag with a bright surround shows its outline unless something covers part of
+    # it, and then the white square's edge may be the cover's: its white square counts
+    # only on a dark surround (a tag cut at its border on a body)
+    squares = squares[_dark_sides(grey, squares) >= 3]
     quads = np.concatenate([outlines, squares])
     quads = quads[_side_lengths(quads).min(1) >= min_side_px]
     if len(quads) == 0:
         return []
     return _decode(grey, quads, codebook, max_errors, sigma)
+
+
+_OUTSIDE = np.concatenate([
+    np.stack([np.arange(1, TAG_CELLS - 1) + 0.5, np.full(TAG_CELLS - 2, -0.5)], axis=1)[None],
+    np.stack([np.full(TAG_CELLS - 2, TAG_CELLS + 0.5), np.arange(1, TAG_CELLS - 1) + 0.5],
+             axis=1)[None],
+    np.stack([np.arange(1, TAG_CELLS - 1) + 0.5, np.full(TAG_CELLS - 2, TAG_CELLS + 0.5)],
+             axis=1)[None],
+    np.stack([np.full(TAG_CELLS - 2, -0.5), np.arange(1, TAG_CELLS - 1) + 0.5], axis=1)[None],
+])  # centres of the cells just outside each side (4, 7, 2)
+
+
+def _dark_sides(grey: NDArray[np.uint8], quads: NDArray[np.float64]) -> NDArray[np.int64]:
+    """Sides (N,) of quads (N, 4, 2) whose outside is darker than the midpoint of the
+    black and white rings (median of the cells just outside the side)."""
+    if len(quads) == 0:
+        return np.zeros(0, dtype=np.int64)
+    cells = _cell_means(grey, quads)
+    mid = 0.5 * (cells[:, _RING_BLACK].mean(1) + cells[:, _RING_WHITE].mean(1))
+    outside = _sample(grey, _apply(_homographies(quads), _OUTSIDE[None]))  # (N, 4, 7)
+    return (np.median(outside, axis=2) < mid[:, None]).sum(1)
 
 
 def _far_from(quads: NDArray[np.float64], others: NDArray[np.float64]) -> NDArray[np.bool_]:
