@@ -622,9 +622,11 @@ _RING_WHITE[1:-1, 1:-1] = True
 _RING_WHITE[2:-2, 2:-2] = False
 
 
-def _cell_grid(sub: tuple[float, ...]) -> NDArray[np.float64]:
-    """Sample points at offsets ``sub`` x ``sub`` around each cell centre, (1, 9k, 9k, 2)."""
-    g = (np.arange(TAG_CELLS)[:, None] + 0.5 + np.array(sub)[None, :]).ravel()
+def _cell_grid(sub: tuple[float, ...], first: float = 0.0, count: int = TAG_CELLS
+               ) -> NDArray[np.float64]:
+    """Sample points at offsets ``sub`` x ``sub`` around each centre of ``count`` x
+    ``count`` cells from cell ``first`` on, shape (1, count k, count k, 2)."""
+    g = (first + np.arange(count)[:, None] + 0.5 + np.array(sub)[None, :]).ravel()
     gx, gy = np.meshgrid(g, g)
     return np.stack([gx, gy], axis=-1)[None]
 
@@ -872,7 +874,11 @@ def _decode(
     max_errors: int | None,
     sigma: float,
 ) -> list[Detection]:
-    """Verify rings, read and decode bits of quads (N, 4, 2); de-duplicated detections."""
+    """Verify rings, read and decode bits of quads (N, 4, 2); de-duplicated detections.
+
+    A quad whose ring is right but whose bits cannot be read safely is read once more
+    from cell values with the blur taken out (:func:`_deblurred_margins`).
+    """
     cells = _cell_means(grey, quads)
     black = cells[:, _RING_BLACK].mean(1)
     white = cells[:, _RING_WHITE].mean(1)
@@ -883,34 +889,112 @@ def _decode(
     ring_wrong = (margin[:, _RING_BLACK] >= 0).sum(1) + (margin[:, _RING_WHITE] <= 0).sum(1)
     valid = (white - black > max(10.0, 6.0 * sigma)) & (ring_wrong <= 1)
     idx = np.flatnonzero(valid)
+    reads = _reads(codebook, quads[idx], margin[idx], ring_wrong[idx], max_errors)
+    unread = idx[np.setdiff1d(np.arange(len(idx)), [j for j, _ in reads])]
+    if unread.size:
+        deblurred = _deblurred_margins(grey, quads[unread])
+        reads += _reads(codebook, quads[unread], deblurred, ring_wrong[unread], max_errors)
+    kept: list[Detection] = []
+    for _, det in sorted(reads, key=lambda r: (r[1].quality, -r[1].hamming), reverse=True):
+        side = _side_lengths(det.corners[None]).mean()
+        if all(np.hypot(*(det.centre - o.centre)) > 0.5 * side for o in kept):
+            kept.append(det)
+    return sorted(kept, key=lambda d: d.tag_id)
+
+
+def _reads(
+    codebook: Codebook,
+    quads: NDArray[np.float64],
+    margin: NDArray[np.float64],
+    ring_wrong: NDArray[np.int64],
+    max_errors: int | None,
+) -> list[tuple[int, Detection]]:
+    """Safe reads of quads (N, 4, 2) with cell margins (N, 9, 9): (index, detection)."""
+    if len(quads) == 0:
+        return []
+    code_margin = margin[:, 2:-2, 2:-2]
+    decoded = codebook.decode_many(code_margin > 0, max_errors)
+    idx = np.flatnonzero([dec.valid for dec in decoded])
     if idx.size == 0:
         return []
-    code_margin = margin[idx, 2:-2, 2:-2]
-    decoded = codebook.decode_many(code_margin > 0, max_errors)
-    use = np.array([dec.valid for dec in decoded])
-    if not use.any():
-        return []
-    idx, code_margin = idx[use], code_margin[use]
-    decoded = [dec for dec in decoded if dec.valid]
+    code_margin, margin = code_margin[idx], margin[idx]
+    decoded = [decoded[j] for j in idx]
     rotation = np.array([dec.rotation for dec in decoded])
     hamming = np.array([dec.hamming for dec in decoded])
     # each cell's margin toward the expected code, in the read orientation
     expected = codebook.read_codes([dec.tag_id for dec in decoded], rotation)
     signed = np.where(expected, code_margin, -code_margin).min((1, 2))
-    ring_worst = np.minimum(-margin[idx][:, _RING_BLACK].max(1), margin[idx][:, _RING_WHITE].min(1))
+    ring_worst = np.minimum(-margin[:, _RING_BLACK].max(1), margin[:, _RING_WHITE].min(1))
     quality = np.clip(0.5 + 0.5 * np.minimum(signed, ring_worst), 0, 1)
     # never flip a confidently read bit, nor any bit of a defective ring
     use = (hamming == 0) | ((signed >= -0.5) & (ring_wrong[idx] == 0))
     unsure = (np.abs(code_margin) < _UNSURE).any((1, 2))
     corners = quads[idx][np.arange(len(idx))[:, None], (_CORNERS[None] - rotation[:, None]) % 4]
-    side = _side_lengths(corners).mean(1)
-    centre = _diagonal_intersection(corners)
-    kept: list[int] = []
-    for j in sorted(range(len(idx)), key=lambda j: (quality[j], -hamming[j]), reverse=True):
+    out = []
+    for j in range(len(idx)):
         if not use[j] or (unsure[j] and _ambiguous(codebook, code_margin[j] > 0,
                                                    code_margin[j], decoded[j])):
             continue  # flipping uncertain bits would read as another tag or orientation
-        if all(np.hypot(*(centre[j] - centre[o])) > 0.5 * side[j] for o in kept):
-            kept.append(j)
-    return sorted((Detection(decoded[j].tag_id, corners[j], decoded[j].hamming,
-                             float(quality[j])) for j in kept), key=lambda d: d.tag_id)
+        out.append((int(idx[j]), Detection(decoded[j].tag_id, corners[j], decoded[j].hamming,
+                                           float(quality[j]))))
+    return out
+
+
+# the deblurred read: an 11 x 11 grid of cells (the tag and one cell around it), 3 x 3
+# samples each; ring cells are known black or white, the others (code, surround) free
+_N_WIDE = TAG_CELLS + 2
+_WIDE_GRID = _cell_grid(_SUB, first=-1.0, count=_N_WIDE)
+_WIDE_BLACK = np.pad(_RING_BLACK, 1)
+_WIDE_WHITE = np.pad(_RING_WHITE, 1)
+_WIDE_FREE = ~(_WIDE_BLACK | _WIDE_WHITE)
+_WIDE_UNKNOWNS = np.concatenate(
+    [_WIDE_BLACK.ravel()[:, None], _WIDE_WHITE.ravel()[:, None],
+     np.eye(_N_WIDE * _N_WIDE)[:, _WIDE_FREE.ravel()]], axis=1)
+_BLUR_PX = (0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0)  # blur sigmas tried, px
+
+
+def _blur_matrix(sigma_cells: float) -> NDArray[np.float64]:
+    """(11, 11) share of cell j in the mean of cell i's samples under a Gaussian blur of
+    ``sigma_cells`` along one axis of the cell grid."""
+    from scipy.special import ndtr
+
+    centres = np.arange(_N_WIDE)[:, None] + 0.5 + np.array(_SUB)[None, :]  # (11, 3)
+    edges = np.arange(_N_WIDE + 1)
+    cdf = ndtr((edges[None, None, :] - centres[:, :, None]) / sigma_cells)
+    return np.diff(cdf, axis=-1).mean(1)
+
+
+def _deblurred_margins(grey: NDArray[np.uint8], quads: NDArray[np.float64]
+                       ) -> NDArray[np.float64]:
+    """Cell margins (N, 9, 9) of quads (N, 4, 2) with the blur taken out.
+
+    Blur mixes each small cell with its neighbours, so a lone code cell reads paler than
+    the wide black ring and the ring's threshold misreads it. The 11 x 11 cell means are
+    modelled as a separable Gaussian blur (sigma from ``_BLUR_PX``, scaled to each axis's
+    cell size) of piecewise-constant cells: black and white ring levels plus a free value
+    per other cell, solved by least squares; the sigma that fits best is kept. Margins are
+    then taken as in :func:`_decode`, from the solved values.
+    """
+    vals = _sample(grey, _apply(_homographies(quads), _WIDE_GRID)).astype(np.float64)
+    k = len(_SUB)
+    obs = vals.reshape(-1, _N_WIDE, k, _N_WIDE, k).mean(axis=(2, 4)).reshape(len(quads), -1)
+    sides = _side_lengths(quads)
+    cell_u = 0.5 * (sides[:, 0] + sides[:, 2]) / TAG_CELLS
+    cell_v = 0.5 * (sides[:, 1] + sides[:, 3]) / TAG_CELLS
+    out = np.empty((len(quads), TAG_CELLS, TAG_CELLS))
+    for n in range(len(quads)):
+        best = None
+        for blur in _BLUR_PX:
+            design = np.kron(_blur_matrix(blur / cell_v[n]), _blur_matrix(blur / cell_u[n]))
+            design = design @ _WIDE_UNKNOWNS
+            theta, *_ = np.linalg.lstsq(design, obs[n], rcond=None)
+            misfit = float(np.sum((design @ theta - obs[n]) ** 2))
+            if best is None or misfit < best[0]:
+                best = (misfit, theta)
+        theta = best[1]
+        cells = np.empty(_N_WIDE * _N_WIDE)
+        cells[_WIDE_BLACK.ravel()], cells[_WIDE_WHITE.ravel()] = theta[0], theta[1]
+        cells[_WIDE_FREE.ravel()] = theta[2:]
+        margin = (cells - 0.5 * (theta[0] + theta[1])) / (0.5 * (theta[1] - theta[0]))
+        out[n] = margin.reshape(_N_WIDE, _N_WIDE)[1:-1, 1:-1]
+    return out
