@@ -70,7 +70,13 @@ Algorithm
    ring. A read is also refused when flipping up to three of its unsure cells (within half a
    contrast of the threshold; more than six unsure cells refuse it outright) gives an exact
    codeword of another ID or orientation: the master list ignores rotations, so one misread
-   bit can otherwise turn a small, tilted tag into another valid one.
+   bit can otherwise turn a small, tilted tag into another valid one. Blur mixes small
+   cells with their neighbours (a lone code cell reads paler than the wide black ring),
+   so a quad whose ring is right but whose bits fail these rules is read once more from
+   cell values with the blur taken out: the 11 x 11 cell means (the tag and one cell
+   around it) are fitted by least squares as a separable Gaussian blur of
+   piecewise-constant cells (ring cells black or white, the others free), at the blur
+   sigma of 0.5-2 px that fits best; the same rules then apply to the solved values.
    Corners are then rotated so that corner 0 is the canonical top-left
    (``docs/conventions.md``).
 5. **De-duplication.** Detections whose centres lie within half a side of a better one
