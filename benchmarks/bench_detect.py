@@ -1,4 +1,5 @@
-"""Detector benchmark (issue 3): accuracy on the studio set, false positives, speed.
+"""Detector benchmark (issues 3, 18): accuracy on the studio and hazard sets, false
+positives, speed on tag boards and on texture-rich gap-trial frames.
 
 Run from the repository root::
 
@@ -10,6 +11,13 @@ side in one run, detector calls interleaved frame by frame on the same frames, a
 reported as medians and ratios, because the machines are shared and noisy. Tracking mode
 runs on 25-frame sequences made from each frame by a slow drift. AprilTag 3 is timed in
 a process of its own (pupil-apriltags corrupts its process's heap).
+
+The hazard set (issue 18) has tags cut at their black border on dark insect-like bodies,
+dim exposure, defocus blur, glints, antennae crossing tags, H.264 and 10/12-bit frames
+(:func:`gaptrack.synth.benchset.hazard_images`). The gap-trial speed rows time both
+detectors on the same frames of studio trials (both presets, all three cameras), where
+texture, not tags, fills the frame; ArUco finds no marker there, so the rows compare the
+cost of searching a real trial's frame.
 """
 
 from __future__ import annotations
@@ -25,7 +33,14 @@ import cv2
 import numpy as np
 
 from gaptrack.io.media import VideoWriter, iter_frames
-from gaptrack.synth.benchset import bench_images, tag_free_images
+from gaptrack.synth.benchset import (
+    bench_images,
+    hazard_images,
+    tag_free_hazard_images,
+    tag_free_images,
+    trial_frames,
+)
+from gaptrack.synth.presets import preset
 from gaptrack.tags.codebook import Codebook
 from gaptrack.tags.detect import detect
 from gaptrack.tags.track import track
@@ -56,6 +71,45 @@ def accuracy(n_images: int, noise: float, seed: int) -> dict:
     return {"rows": rows, "wrong": wrong_total, "n_images": n_images, "noise": noise}
 
 
+def hazard_accuracy(n_images: int, seed: int, bit_depth: int = 8) -> dict:
+    """Recall and RMS corner error per size bin on the hazard set, clear and crossed tags."""
+    sizes = [14, 16, 18, 20, 24, 30, 40, 60, 100, 150]
+    book = Codebook.named("master")
+    rows, wrong_total = [], 0
+    for image in hazard_images(n_images, sizes, seed=seed, bit_depth=bit_depth):
+        found = detect(image.image, codebook=book)
+        matched, wrong = _match(found, image)
+        wrong_total += wrong
+        for k, det in enumerate(matched):
+            err = None if det is None else det.corners - image.corners[k]
+            rows.append((image.min_side_px[k], bool(image.occluded[k]), err))
+    return {"rows": rows, "wrong": wrong_total, "n_images": n_images, "bits": bit_depth}
+
+
+def hazard_table(result: dict) -> str:
+    lines = [f"Hazard set: {result['n_images']} frames 1280x1024, {result['bits']}-bit, "
+             "6 tags each cut at the black border on dark bodies (albedo 0.05-0.2), tilt up "
+             "to 60 deg, white 60-110, defocus sigma 0.5-1.5 px, glints on 30 %, antennae "
+             "across 25 %, H.264 (crf 28) on a quarter of 8-bit frames. Size = shortest "
+             "projected side.", "",
+             "| size (px) | clear tags | recall | RMS corner error (px) | crossed tags | recall |",
+             "|---|---|---|---|---|---|"]
+    for lo, hi in BINS:
+        clear = [r for r in result["rows"] if lo <= r[0] < hi and not r[1]]
+        crossed = [r for r in result["rows"] if lo <= r[0] < hi and r[1]]
+        if not clear and not crossed:
+            continue
+        hits = [r[2] for r in clear if r[2] is not None]
+        rms = np.sqrt(np.mean(np.sum(np.concatenate(hits) ** 2, axis=1))) if hits else np.nan
+        label = f"{lo}-{hi}" if hi < 1000 else f">= {lo}"
+        rec = f"{len(hits) / len(clear):.2%}" if clear else "-"
+        xrec = (f"{sum(r[2] is not None for r in crossed) / len(crossed):.2%}"
+                if crossed else "-")
+        lines.append(f"| {label} | {len(clear)} | {rec} | {rms:.3f} | {len(crossed)} | {xrec} |")
+    lines.append(f"\nWrong IDs: **{result['wrong']}**.")
+    return "\n".join(lines)
+
+
 def accuracy_table(result: dict) -> str:
     lines = [f"Studio set: {result['n_images']} frames 1280x1024, 6 tags each, tilt up to 60 deg, "
              f"noise sigma {result['noise']:g}, motion blur up to 1.5 px, vignetting 0.3, "
@@ -77,6 +131,36 @@ def false_positives(n_frames: int) -> tuple[int, int]:
     book = Codebook.named("master")
     count = sum(len(detect(f, codebook=book)) for f in tag_free_images(n_frames))
     return count, n_frames
+
+
+def hazard_false_positives(n_frames: int) -> tuple[int, int]:
+    book = Codebook.named("master")
+    return sum(len(detect(f, codebook=book)) for f in tag_free_hazard_images(n_frames)), n_frames
+
+
+def trial_speed(name: str, n: int) -> dict[str, float]:
+    """Median ms per frame of both detectors on the same frames of a studio gap trial."""
+    frames = [f for item in trial_frames(preset(name), n) for f in item.values()]
+    aruco = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_5X5_1000),
+                                    cv2.aruco.DetectorParameters())
+    runs = {"gaptrack BEEtag (full frame)": detect,
+            "OpenCV ArUco DICT_5X5_1000": aruco.detectMarkers}
+    times: dict[str, list[float]] = {k: [] for k in runs}
+    for _ in range(3):
+        for frame in frames:
+            for key, run in runs.items():
+                t0 = time.perf_counter()
+                run(frame)
+                times[key].append(time.perf_counter() - t0)
+    sequence = frames[::3]  # one camera's frames in order: a video for tracking mode
+    t0 = time.perf_counter()
+    for _ in track(sequence):
+        pass
+    times[TRACKING_TRIAL] = [(time.perf_counter() - t0) / len(sequence)]
+    return {k: 1000 * float(np.median(v)) for k, v in times.items()}
+
+
+TRACKING_TRIAL = "gaptrack BEEtag (tracking mode, the trial's frames)"
 
 
 def _speed_frames(width: int, height: int, family: str, n: int) -> list[np.ndarray]:
@@ -176,10 +260,16 @@ def main() -> None:
     parser.add_argument("--speed-only", action="store_true", help="only the speed tables")
     args = parser.parse_args()
     n_acc, n_free, n_speed = (20, 200, 10) if args.quick else (400, 10000, 60)
+    n_trial = 20 if args.quick else 100
     print(f"## Detector ({date.today()}, {platform.machine()}, {platform.processor() or '?'}, "
           f"Python {platform.python_version()}, OpenCV {cv2.__version__})\n")
     if not args.speed_only:
         quality(n_acc, n_free)
+    cv2.setNumThreads(1)
+    print("\n### Speed on gap-trial frames, OpenCV threads = 1 (studio trials, 3 cameras; "
+          "medians)\n")
+    print(speed_table({(p.width, p.height): trial_speed(p.name, n_trial)
+                       for p in map(preset, ("animal", "robot"))}))
     sizes = ((1280, 1024), (1920, 1080))
     default_threads = cv2.getNumThreads()
     for threads in sorted({1, default_threads}):
@@ -202,6 +292,14 @@ def quality(n_acc: int, n_free: int) -> None:
     fp, n = false_positives(n_free)
     print(f"\n### False positives\n\n{fp} detections in {n} tag-free frames (1280x1024, "
           "clutter, texture, noise sigma 3, uneven light).")
+    print("\n### Hazard set (8-bit)\n")
+    print(hazard_table(hazard_accuracy(n_acc, seed=5)))
+    for bits in (10, 12):
+        print(f"\n### Hazard set ({bits}-bit)\n")
+        print(hazard_table(hazard_accuracy(max(n_acc // 4, 5), seed=6, bit_depth=bits)))
+    fp, n = hazard_false_positives(n_free)
+    print(f"\n{fp} detections in {n} tag-free hazard frames (dark insect bodies, legs, "
+          "textured ground, dim, blurred).")
 
 
 if __name__ == "__main__":
