@@ -838,11 +838,14 @@ def _dark_sides(grey: NDArray[np.uint8], quads: NDArray[np.float64]) -> NDArray[
 
 
 def _far_from(quads: NDArray[np.float64], others: NDArray[np.float64]) -> NDArray[np.bool_]:
-    """Whether each quad (N, 4, 2) lies more than a quarter side from every other (M, 4, 2)."""
+    """Whether each quad (N, 4, 2) differs from every other (M, 4, 2): its centre lies
+    more than a quarter side away, or its size differs by more than a quarter."""
     if len(others) == 0 or len(quads) == 0:
         return np.ones(len(quads), dtype=bool)
-    gap = np.linalg.norm(quads.mean(1)[:, None] - others.mean(1)[None], axis=2).min(1)
-    return gap > 0.25 * _side_lengths(quads).mean(1)
+    side, other_side = _side_lengths(quads).mean(1), _side_lengths(others).mean(1)
+    gap = np.linalg.norm(quads.mean(1)[:, None] - others.mean(1)[None], axis=2)
+    same = (gap <= 0.25 * side[:, None]) & (np.abs(other_side[None] / side[:, None] - 1) <= 0.25)
+    return ~same.any(1)
 
 
 _UNSURE = 0.5
