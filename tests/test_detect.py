@@ -314,3 +314,31 @@ def test_reads_one_unsure_bit_from_another_tag_are_rejected():
     unsure = confident.copy()
     unsure.flat[cell] *= 0.2  # that cell read close to the threshold
     assert _ambiguous(book, bits, unsure, decoded)
+
+
+@pytest.mark.parametrize("crf", [None, 18])
+def test_cut_tags_on_dark_bodies_dim_blurred_and_compressed(crf):
+    """Tags cut at their black border on dark insect bodies (albedo 0.05-0.2), tilted up
+    to 60 degrees, dim (white at 60-110), defocused (sigma 0.5-1 px), and in H.264: every
+    tag of 30 px and more is found with its ID (20 px and more without compression), and
+    nothing else. Corner accuracy is checked at what the detector achieves today (issue
+    18 asks for 0.1 px)."""
+    from gaptrack.synth.benchset import hazard_images
+
+    frames = hazard_images(4, [20, 24, 30, 40, 60, 100], seed=11, blur_sigma_px=(0.5, 1.0),
+                           specular_fraction=0.0, crossed_fraction=0.0, supersample=2,
+                           h264_fraction=0.0 if crf is None else 1.0, crf=crf or 28)
+    smallest = 20 if crf is None else 30
+    errors = []
+    for image in frames:
+        found = {d.tag_id: d for d in detect(image.image)}
+        assert set(found) <= set(image.tag_ids.tolist())
+        for k, tag_id in enumerate(image.tag_ids):
+            if image.min_side_px[k] >= smallest:
+                assert int(tag_id) in found
+                errors.append(np.linalg.norm(found[int(tag_id)].corners - image.corners[k],
+                                             axis=1))
+    errors = np.concatenate(errors)
+    # measured: RMS 0.104 px, worst 0.23 px; with H.264, 0.142 and 0.27 px
+    assert np.sqrt(np.mean(errors**2)) < (0.13 if crf is None else 0.2)
+    assert errors.max() < (0.35 if crf is None else 0.4)
