@@ -900,6 +900,10 @@ def _decode(
     idx = np.flatnonzero(valid)
     reads = _reads(codebook, quads[idx], margin[idx], ring_wrong[idx], max_errors)
     unread = idx[np.setdiff1d(np.arange(len(idx)), [j for j, _ in reads])]
+    if unread.size and reads:  # not another quad over a tag already read
+        read = np.stack([det.corners for _, det in reads])
+        gap = np.linalg.norm(quads[unread].mean(1)[:, None] - read.mean(1)[None], axis=2)
+        unread = unread[(gap > 0.5 * _side_lengths(read).mean(1)[None]).all(1)]
     if unread.size:
         deblurred = _deblurred_margins(grey, quads[unread])
         reads += _reads(codebook, quads[unread], deblurred, ring_wrong[unread], max_errors)
@@ -992,14 +996,12 @@ def _deblurred_margins(grey: NDArray[np.uint8], quads: NDArray[np.float64]
     cell_v = 0.5 * (sides[:, 1] + sides[:, 3]) / TAG_CELLS
     out = np.empty((len(quads), TAG_CELLS, TAG_CELLS))
     for n in range(len(quads)):
-        best = None
+        best = (np.inf, np.empty(0))
         for blur in _BLUR_PX:
             design = np.kron(_blur_matrix(blur / cell_v[n]), _blur_matrix(blur / cell_u[n]))
-            design = design @ _WIDE_UNKNOWNS
-            theta, *_ = np.linalg.lstsq(design, obs[n], rcond=None)
-            misfit = float(np.sum((design @ theta - obs[n]) ** 2))
-            if best is None or misfit < best[0]:
-                best = (misfit, theta)
+            theta, misfit, *_ = np.linalg.lstsq(design @ _WIDE_UNKNOWNS, obs[n], rcond=None)
+            if misfit.size and misfit[0] < best[0]:
+                best = (float(misfit[0]), theta)
         theta = best[1]
         cells = np.empty(_N_WIDE * _N_WIDE)
         cells[_WIDE_BLACK.ravel()], cells[_WIDE_WHITE.ravel()] = theta[0], theta[1]
