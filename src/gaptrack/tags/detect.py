@@ -799,9 +799,9 @@ def _verify(
     if refine and len(outlines):
         outlines, ok = _refine(grey, outlines, ring_first)
         outlines = outlines[ok]
-    # a tag with a white margin shows both its outline and its white square: the
-    # square is refined only where no outline was
-    squares = squares[_far_from(squares, outlines)]
+    # a tag with a white margin shows its outline, its white square and its margin's
+    # outer edge (taken for a larger square): the squares count only where no outline is
+    squares = squares[~_over(squares, outlines)]
     if refine and len(squares):
         squares, ok = _refine(grey, squares, np.ones(len(squares), dtype=bool))
         squares = squares[ok]
@@ -835,6 +835,15 @@ def _dark_sides(grey: NDArray[np.uint8], quads: NDArray[np.float64]) -> NDArray[
     mid = 0.5 * (cells[:, _RING_BLACK].mean(1) + cells[:, _RING_WHITE].mean(1))
     outside = _sample(grey, _apply(_homographies(quads), _OUTSIDE[None]))  # (N, 4, 7)
     return (np.median(outside, axis=2) < mid[:, None]).sum(1)
+
+
+def _over(quads: NDArray[np.float64], others: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """Whether each quad (N, 4, 2) is centred within half a side of one of ``others``
+    (M, 4, 2), whatever its size: on the same tag."""
+    if len(others) == 0 or len(quads) == 0:
+        return np.zeros(len(quads), dtype=bool)
+    gap = np.linalg.norm(quads.mean(1)[:, None] - others.mean(1)[None], axis=2)
+    return (gap < 0.5 * _side_lengths(others).mean(1)[None]).any(1)
 
 
 def _far_from(quads: NDArray[np.float64], others: NDArray[np.float64]) -> NDArray[np.bool_]:
@@ -900,10 +909,10 @@ def _decode(
     idx = np.flatnonzero(valid)
     reads = _reads(codebook, quads[idx], margin[idx], ring_wrong[idx], max_errors)
     unread = idx[np.setdiff1d(np.arange(len(idx)), [j for j, _ in reads])]
+    # blur mixes cells only when they are small: larger ones are sampled well inside
+    unread = unread[_side_lengths(quads[unread]).mean(1) < _DEBLUR_BELOW_PX]
     if unread.size and reads:  # not another quad over a tag already read
-        read = np.stack([det.corners for _, det in reads])
-        gap = np.linalg.norm(quads[unread].mean(1)[:, None] - read.mean(1)[None], axis=2)
-        unread = unread[(gap > 0.5 * _side_lengths(read).mean(1)[None]).all(1)]
+        unread = unread[~_over(quads[unread], np.stack([det.corners for _, det in reads]))]
     if unread.size:
         deblurred = _deblurred_margins(grey, quads[unread])
         reads += _reads(codebook, quads[unread], deblurred, ring_wrong[unread], max_errors)
@@ -964,6 +973,7 @@ _WIDE_UNKNOWNS = np.concatenate(
     [_WIDE_BLACK.ravel()[:, None], _WIDE_WHITE.ravel()[:, None],
      np.eye(_N_WIDE * _N_WIDE)[:, _WIDE_FREE.ravel()]], axis=1)
 _BLUR_PX = (0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0)  # blur sigmas tried, px
+_DEBLUR_BELOW_PX = 60.0  # tags read with the blur taken out: sides below this, px
 
 
 def _blur_matrix(sigma_cells: float) -> NDArray[np.float64]:
