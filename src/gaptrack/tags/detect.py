@@ -652,11 +652,14 @@ def _cell_means(
 
 def _plausible(grey: NDArray[np.uint8], quads: NDArray[np.float64]) -> NDArray[np.bool_]:
     """Cheap ring test on unrefined quads (N, 4, 2): most ring cells (centre samples) on
-    the right side of the midpoint of the ring means."""
+    the right side of the midpoint of the ring means, and a code that is neither all
+    white nor all black (every code of the master list has 4 to 21 white cells of 25)."""
     cells = _cell_means(grey, quads, _CENTRE_GRID)
     black, white = cells[:, _RING_BLACK], cells[:, _RING_WHITE]
     thr = 0.5 * (black.mean(1) + white.mean(1))[:, None]
-    return ((black < thr).mean(1) >= 0.75) & ((white > thr).mean(1) >= 0.75)
+    code_white = (cells[:, 2:-2, 2:-2].reshape(len(quads), -1) > thr).sum(1)
+    mixed = (code_white > 0) & (code_white < (TAG_CELLS - 4) ** 2)
+    return ((black < thr).mean(1) >= 0.75) & ((white > thr).mean(1) >= 0.75) & mixed
 
 
 def detect(
