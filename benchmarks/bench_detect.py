@@ -56,34 +56,34 @@ def _match(found, image):
     return [by_id.get(int(t)) for t in image.tag_ids], wrong
 
 
-def accuracy(n_images: int, noise: float, seed: int) -> dict:
-    """Recall per projected-size bin, RMS corner error, wrong IDs."""
-    sizes = [14, 16, 18, 20, 24, 30, 40, 60, 100, 150]
+SIZES = [14, 16, 18, 20, 24, 30, 40, 60, 100, 150]
+
+
+def _scored(frames) -> tuple[list, int]:
+    """Per true tag of each frame: (shortest side px, crossed, corner errors or None);
+    and the count of wrong-ID detections."""
     book = Codebook.named("master")
     rows, wrong_total = [], 0
-    for image in bench_images(n_images, sizes, noise_sigma=noise, seed=seed):
-        found = detect(image.image, codebook=book)
-        matched, wrong = _match(found, image)
+    for image in frames:
+        matched, wrong = _match(detect(image.image, codebook=book), image)
         wrong_total += wrong
+        crossed = image.occluded if image.occluded is not None else [False] * len(matched)
         for k, det in enumerate(matched):
             err = None if det is None else det.corners - image.corners[k]
-            rows.append((image.min_side_px[k], image.side_px[k], image.tilt_deg[k], err))
-    return {"rows": rows, "wrong": wrong_total, "n_images": n_images, "noise": noise}
+            rows.append((image.min_side_px[k], bool(crossed[k]), err))
+    return rows, wrong_total
+
+
+def accuracy(n_images: int, noise: float, seed: int) -> dict:
+    """Recall per projected-size bin, RMS corner error, wrong IDs."""
+    rows, wrong = _scored(bench_images(n_images, SIZES, noise_sigma=noise, seed=seed))
+    return {"rows": rows, "wrong": wrong, "n_images": n_images, "noise": noise}
 
 
 def hazard_accuracy(n_images: int, seed: int, bit_depth: int = 8) -> dict:
     """Recall and RMS corner error per size bin on the hazard set, clear and crossed tags."""
-    sizes = [14, 16, 18, 20, 24, 30, 40, 60, 100, 150]
-    book = Codebook.named("master")
-    rows, wrong_total = [], 0
-    for image in hazard_images(n_images, sizes, seed=seed, bit_depth=bit_depth):
-        found = detect(image.image, codebook=book)
-        matched, wrong = _match(found, image)
-        wrong_total += wrong
-        for k, det in enumerate(matched):
-            err = None if det is None else det.corners - image.corners[k]
-            rows.append((image.min_side_px[k], bool(image.occluded[k]), err))
-    return {"rows": rows, "wrong": wrong_total, "n_images": n_images, "bits": bit_depth}
+    rows, wrong = _scored(hazard_images(n_images, SIZES, seed=seed, bit_depth=bit_depth))
+    return {"rows": rows, "wrong": wrong, "n_images": n_images, "bits": bit_depth}
 
 
 def hazard_table(result: dict) -> str:
@@ -119,7 +119,7 @@ def accuracy_table(result: dict) -> str:
         sel = [r for r in result["rows"] if lo <= r[0] < hi]
         if not sel:
             continue
-        hits = [r[3] for r in sel if r[3] is not None]
+        hits = [r[2] for r in sel if r[2] is not None]
         rms = np.sqrt(np.mean(np.sum(np.concatenate(hits) ** 2, axis=1))) if hits else np.nan
         label = f"{lo}-{hi}" if hi < 1000 else f">= {lo}"
         lines.append(f"| {label} | {len(sel)} | {len(hits) / len(sel):.2%} | {rms:.3f} |")
