@@ -808,36 +808,11 @@ def _verify(
     if refine and len(squares):
         squares, ok = _refine(grey, squares, np.ones(len(squares), dtype=bool))
         squares = squares[ok]
-    # a tag with a bright surround shows its outline unless something covers part of
-    # it, and then the white square's edge may be the cover's: its white square counts
-    # only on a dark surround (a tag cut at its border on a body)
-    squares = squares[_dark_sides(grey, squares) >= 3]
     quads = np.concatenate([outlines, squares])
     quads = quads[_side_lengths(quads).min(1) >= min_side_px]
     if len(quads) == 0:
         return []
     return _decode(grey, quads, codebook, max_errors, sigma)
-
-
-_OUTSIDE = np.concatenate([
-    np.stack([np.arange(1, TAG_CELLS - 1) + 0.5, np.full(TAG_CELLS - 2, -0.5)], axis=1)[None],
-    np.stack([np.full(TAG_CELLS - 2, TAG_CELLS + 0.5), np.arange(1, TAG_CELLS - 1) + 0.5],
-             axis=1)[None],
-    np.stack([np.arange(1, TAG_CELLS - 1) + 0.5, np.full(TAG_CELLS - 2, TAG_CELLS + 0.5)],
-             axis=1)[None],
-    np.stack([np.full(TAG_CELLS - 2, -0.5), np.arange(1, TAG_CELLS - 1) + 0.5], axis=1)[None],
-])  # centres of the cells just outside each side (4, 7, 2)
-
-
-def _dark_sides(grey: NDArray[np.uint8], quads: NDArray[np.float64]) -> NDArray[np.int64]:
-    """Sides (N,) of quads (N, 4, 2) whose outside is darker than the midpoint of the
-    black and white rings (median of the cells just outside the side)."""
-    if len(quads) == 0:
-        return np.zeros(0, dtype=np.int64)
-    cells = _cell_means(grey, quads)
-    mid = 0.5 * (cells[:, _RING_BLACK].mean(1) + cells[:, _RING_WHITE].mean(1))
-    outside = _sample(grey, _apply(_homographies(quads), _OUTSIDE[None]))  # (N, 4, 7)
-    return (np.median(outside, axis=2) < mid[:, None]).sum(1)
 
 
 def _over(quads: NDArray[np.float64], others: NDArray[np.float64]) -> NDArray[np.bool_]:
@@ -913,7 +888,7 @@ def _decode(
     reads = _reads(codebook, quads[idx], margin[idx], ring_wrong[idx], max_errors)
     unread = idx[np.setdiff1d(np.arange(len(idx)), [j for j, _ in reads])]
     # blur mixes cells only when they are small: larger ones are sampled well inside
-    unread = unread[_side_lengths(quads[unread]).mean(1) < _DEBLUR_BELOW_PX]
+    unread = unread[_side_lengths(quads[unread]).min(1) < _DEBLUR_BELOW_PX]
     if unread.size and reads:  # not another quad over a tag already read
         unread = unread[~_over(quads[unread], np.stack([det.corners for _, det in reads]))]
     if unread.size:
@@ -976,7 +951,7 @@ _WIDE_UNKNOWNS = np.concatenate(
     [_WIDE_BLACK.ravel()[:, None], _WIDE_WHITE.ravel()[:, None],
      np.eye(_N_WIDE * _N_WIDE)[:, _WIDE_FREE.ravel()]], axis=1)
 _BLUR_PX = (0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0)  # blur sigmas tried, px
-_DEBLUR_BELOW_PX = 60.0  # tags read with the blur taken out: sides below this, px
+_DEBLUR_BELOW_PX = 60.0  # tags read with the blur taken out: shortest side below this, px
 
 
 def _blur_matrix(sigma_cells: float) -> NDArray[np.float64]:
