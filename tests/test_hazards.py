@@ -72,8 +72,10 @@ def _body_render(hazards: Hazards):
 
 
 def test_none_is_todays_clean_studio_and_realistic_the_papers_case():
-    assert Hazards.none() == Hazards() == ANIMAL.hazards == ROBOT.hazards
-    assert RenderSettings().resolved(ANIMAL).hazards == Hazards.none()
+    # the animal preset is the paper's case (a cut tag on a dark insect); the robot's
+    # tag has its white margin on a light chassis
+    assert Hazards.none() == Hazards() == ROBOT.hazards
+    assert ANIMAL.hazards == RenderSettings().resolved(ANIMAL).hazards == Hazards.realistic()
     assert RenderSettings().effective_gain == 1.0
     clean = Hazards.none()
     assert (clean.tag_margin_cells, clean.body_albedo, clean.white_level) == (1, None, None)
@@ -179,14 +181,14 @@ def test_highlight_sits_where_the_geometry_mirrors_the_lamp():
 def test_specular_hazard_makes_the_body_tag_glossy():
     tag = body_quads(ANIMAL, np.eye(3), np.zeros(3), hazards=Hazards(specular=0.5))[6]
     assert tag.gloss is not None and tag.gloss.strength == pytest.approx(0.5 * PAPER_WHITE)
-    assert body_quads(ANIMAL, np.eye(3), np.zeros(3))[6].gloss is None
+    assert body_quads(ANIMAL, np.eye(3), np.zeros(3), hazards=Hazards.none())[6].gloss is None
 
 
 def test_antenna_crosses_the_tag_for_part_of_the_stride():
     body = ANIMAL.body
     R, com = np.eye(3), np.zeros(3)
     quads = body_quads(ANIMAL, R, com, hazards=Hazards(antenna=True))
-    assert len(quads) == 8 and len(body_quads(ANIMAL, R, com)) == 7
+    assert len(quads) == 8 and len(body_quads(ANIMAL, R, com, hazards=Hazards.none())) == 7
     renderer = Renderer(_down_camera(64, 48), [])
     grid = (np.mgrid[0:9, 0:9].reshape(2, -1).T + 0.5) / 9 - 0.5
     tag_points = np.c_[grid * body.tag_size_m, np.full(81, body.tag_offset_m[2])]
@@ -285,7 +287,7 @@ def test_tag_free_hazard_frames_are_dim_and_cluttered():
 
 def test_trial_frames_render_every_camera_in_memory():
     small = replace(ANIMAL, width=320, height=256)
-    clean = list(trial_frames(small, 8, supersample=1))
+    clean = list(trial_frames(small, 8, hazards=Hazards.none(), supersample=1))
     dim = list(trial_frames(small, 8, hazards=Hazards.realistic(), supersample=1))
     assert len(clean) == len(dim) == 8
     for frames in (clean[0], dim[0]):

@@ -22,6 +22,7 @@ from gaptrack.config import load_config
 from gaptrack.errors import ConfigError, OutputError, OutputExistsError
 from gaptrack.session import Manifest, file_digest, reconstruct_session, stage_key
 from gaptrack.session.executor import plan_workers, run_tasks
+from gaptrack.synth.hazards import Hazards
 from gaptrack.synth.presets import ANIMAL
 from gaptrack.synth.studio import RenderSettings, simulate_session
 from gaptrack.synth.trial import TrialSpec
@@ -38,8 +39,11 @@ def studio(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("session") / "studio"
     specs = [(name, TrialSpec(gap, 0.6, np.radians(12), n_frames=N_FRAMES, encounter_fraction=0.5))
              for name, gap in zip(TRIALS, (0.04, 0.03, np.inf), strict=True)]
+    # the clean studio: these tests are about running sessions; one sample per pixel of
+    # the realistic animal fits above 1 px RMS and is rejected
     simulate_session(ANIMAL, specs, out, jobs=2,
-                     settings=RenderSettings(supersample=1, max_shutter_samples=1))
+                     settings=RenderSettings(supersample=1, max_shutter_samples=1,
+                                             hazards=Hazards.none()))
     return out
 
 

@@ -15,6 +15,7 @@ from gaptrack.geometry import Camera
 from gaptrack.io.cameras import read_cameras
 from gaptrack.io.media import probe
 from gaptrack.io.tables import TRUTH_BODY, TRUTH_CORNERS, TRUTH_TAGS, TRUTH_TRIAL, read_table
+from gaptrack.synth.hazards import Hazards
 from gaptrack.synth.presets import ANIMAL, ROBOT
 from gaptrack.synth.render import Renderer, finish
 from gaptrack.synth.scenes import Placement, accuracy_object, tag_board_quads
@@ -32,7 +33,9 @@ def session(tmp_path_factory):
     out = tmp_path_factory.mktemp("studio") / "animal"
     spec = TrialSpec(0.04, 0.6, np.radians(12), n_frames=N_FRAMES, encounter_fraction=0.5)
     cliff = TrialSpec(np.inf, 0.6, 0.0, n_frames=N_FRAMES, encounter_fraction=0.5)
-    settings = RenderSettings(supersample=2, max_shutter_samples=2)
+    # the clean studio: these tests check the truth's geometry, which hazards never move
+    # (tests/test_hazards.py), and that every corner is seen
+    settings = RenderSettings(supersample=2, max_shutter_samples=2, hazards=Hazards.none())
     simulate_session(ANIMAL, [("t1", spec), ("cliff", cliff)], out, settings=settings,
                      jobs=2)
     return out

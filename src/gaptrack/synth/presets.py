@@ -107,6 +107,7 @@ ANIMAL = StudioPreset(
                   tag_size_m=0.016, tag_offset_m=(0.0, 0.0, 0.004)),
     width=1280, height=1024, gap_depth_bl=0.7, speed_m_s=0.6, stride_hz=14.0,
     bounce_fraction=0.05, view_scale_m=0.30, camera_distance_m=0.70,
+    hazards=Hazards.realistic(),
 )
 
 ROBOT = StudioPreset(
