@@ -31,7 +31,8 @@ Algorithm
      and BEEtag's own examples), whose ring merges with the body and has no outline.
 
    A cheap ring test on the rough quad (the centres of most ring cells on the right side
-   of the tag's own threshold) drops most of the others before refinement. A tag darker
+   of the tag's own threshold, and code cells of both colours, as every code has) drops
+   most of the others before refinement. A tag darker
    than its surroundings (in shade on bright ground) has a white margin that is itself
    dark against the local mean, so its outline is the margin's, one cell too large on
    each side: an outline failing the ring test is tried again cut back from 11 to 9
