@@ -643,12 +643,14 @@ _CENTRE_GRID = _cell_grid((0.0,))  # cell centres only (the cheap ring test)
 
 
 def _cell_means(
-    grey: NDArray[np.uint8], quads: NDArray[np.float64], grid: NDArray[np.float64] = _CELL_GRID
+    grey: NDArray[np.uint8], quads: NDArray[np.float64], grid: NDArray[np.float64] = _CELL_GRID,
+    cells: int = TAG_CELLS,
 ) -> NDArray[np.float64]:
-    """Mean of the samples of each cell's points in ``grid`` (:func:`_cell_grid`), (N, 9, 9)."""
-    k = grid.shape[1] // TAG_CELLS
+    """Mean of the samples of each cell's points in ``grid`` (:func:`_cell_grid` of
+    ``cells`` x ``cells`` cells), shape (N, cells, cells)."""
+    k = grid.shape[1] // cells
     vals = _sample(grey, _apply(_homographies(quads), grid)).astype(np.float64)
-    return vals.reshape(-1, TAG_CELLS, k, TAG_CELLS, k).mean(axis=(2, 4))
+    return vals.reshape(-1, cells, k, cells, k).mean(axis=(2, 4))
 
 
 def _plausible(grey: NDArray[np.uint8], quads: NDArray[np.float64]) -> NDArray[np.bool_]:
@@ -977,9 +979,7 @@ def _deblurred_margins(grey: NDArray[np.uint8], quads: NDArray[np.float64]
     per other cell, solved by least squares; the sigma that fits best is kept. Margins are
     then taken as in :func:`_decode`, from the solved values.
     """
-    vals = _sample(grey, _apply(_homographies(quads), _WIDE_GRID)).astype(np.float64)
-    k = len(_SUB)
-    obs = vals.reshape(-1, _N_WIDE, k, _N_WIDE, k).mean(axis=(2, 4)).reshape(len(quads), -1)
+    obs = _cell_means(grey, quads, _WIDE_GRID, _N_WIDE).reshape(len(quads), -1)
     sides = _side_lengths(quads)
     cell_u = 0.5 * (sides[:, 0] + sides[:, 2]) / TAG_CELLS
     cell_v = 0.5 * (sides[:, 1] + sides[:, 3]) / TAG_CELLS
