@@ -419,9 +419,15 @@ def _printed_tag(tag_id: int, side_m: float, R: NDArray, centre: NDArray, margin
     return Quad(quad.origin, quad.axis_u, quad.axis_v, texture, 1.0, False, gloss)
 
 
-def _check_range(name: str, bounds: tuple[float, float], lo: float, hi: float) -> None:
-    if not lo <= bounds[0] <= bounds[1] <= hi:
-        raise InputError(f"{name} must be a range (low, high) within [{lo}, {hi}], got {bounds}")
+def _check_ranges(white_level: tuple[float, float], blur_sigma_px: tuple[float, float],
+                  body_albedo: tuple[float, float]) -> None:
+    """Refuse hazard ranges that are not (low, high) within their bounds."""
+    for name, bounds, hi in (("white_level", white_level, 255.0),
+                             ("blur_sigma_px", blur_sigma_px, 10.0),
+                             ("body_albedo", body_albedo, 1.0)):
+        if not 0.0 <= bounds[0] <= bounds[1] <= hi:
+            raise InputError(f"{name} must be a range (low, high) within [0, {hi}], "
+                             f"got {bounds}")
 
 
 def hazard_images(
@@ -470,10 +476,7 @@ def hazard_images(
     draws of the hazards they share. Glints need a lamp above the horizon: tags tilted
     far from the camera get none, so about half of the ``specular_fraction`` glint.
     """
-    for name, bounds, hi in (("white_level", white_level, 255.0),
-                             ("blur_sigma_px", blur_sigma_px, 10.0),
-                             ("body_albedo", body_albedo, 1.0)):
-        _check_range(name, bounds, 0.0, hi)
+    _check_ranges(white_level, blur_sigma_px, body_albedo)
     for name, value in (("specular_fraction", specular_fraction),
                         ("crossed_fraction", crossed_fraction),
                         ("h264_fraction", 0.0 if h264_fraction is None else h264_fraction)):
@@ -581,10 +584,7 @@ def tag_free_hazard_images(
     its own sigma, and reused with shifts, a fresh exposure, light and noise, so ten
     thousand frames stay cheap.
     """
-    for name, bounds, hi in (("white_level", white_level, 255.0),
-                             ("blur_sigma_px", blur_sigma_px, 10.0),
-                             ("body_albedo", body_albedo, 1.0)):
-        _check_range(name, bounds, 0.0, hi)
+    _check_ranges(white_level, blur_sigma_px, body_albedo)
     rng = np.random.default_rng(seed)
     camera = bench_camera(width, height)
     bases = []
