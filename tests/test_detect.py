@@ -342,3 +342,21 @@ def test_cut_tags_on_dark_bodies_dim_blurred_and_compressed(crf):
     # measured: RMS 0.104 px, worst 0.23 px; with H.264, 0.142 and 0.27 px
     assert np.sqrt(np.mean(errors**2)) < (0.13 if crf is None else 0.2)
     assert errors.max() < (0.35 if crf is None else 0.4)
+
+
+@pytest.mark.parametrize("seed", [11, 12])
+def test_tags_in_heavily_compressed_video_are_fitted_whole(seed):
+    """H.264 at crf 28 smears and rings the edges of cut tags on dark bodies, so the edge
+    refinement of some does not converge, or converges off: the whole-tag model fit
+    still finds every tag of 40 px and more (the edge refinement alone: 27 of these 31),
+    and no other ID."""
+    from gaptrack.synth.benchset import hazard_images
+
+    frames = hazard_images(4, [40, 60, 100], seed=seed, blur_sigma_px=(0.5, 1.0),
+                           specular_fraction=0.0, crossed_fraction=0.0, supersample=2,
+                           h264_fraction=1.0, crf=28)
+    for image in frames:
+        found = {d.tag_id for d in detect(image.image)}
+        assert found <= set(image.tag_ids.tolist())
+        assert {int(t) for k, t in enumerate(image.tag_ids)
+                if image.min_side_px[k] >= 40} <= found

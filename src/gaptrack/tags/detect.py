@@ -78,6 +78,12 @@ Algorithm
    around it) are fitted by least squares as a separable Gaussian blur of
    piecewise-constant cells (ring cells black or white, the others free), at the blur
    sigma of 0.5-2 px that fits best; the same rules then apply to the solved values.
+   Where the edges themselves fail (H.264 at a low bitrate smears and rings them, so a
+   candidate's edge refinement does not converge, or converges a fraction of a cell off
+   and its ring reads right but its bits do not), the tag is fitted as a whole
+   (:mod:`gaptrack.tags.tagfit`: a blurred piecewise-constant tag through its
+   homography, corners and blur by Levenberg-Marquardt over every pixel of the tag) and
+   read again by the same rules. It costs milliseconds per tag, so it runs only there.
    Corners are then rotated so that corner 0 is the canonical top-left
    (``docs/conventions.md``).
 5. **De-duplication.** Detections whose centres lie within half a side of a better one
@@ -102,6 +108,7 @@ from numpy.typing import NDArray
 
 from gaptrack.errors import ConfigError, InputError
 from gaptrack.tags.codebook import TAG_CELLS, Codebook
+from gaptrack.tags.tagfit import fit_tag
 
 __all__ = ["Detection", "detect", "to_grey"]
 
@@ -802,20 +809,38 @@ def _verify(
     # shrunk outlines and white squares start with a ring pass: an outer-edge search
     # would lock onto the margin's outer edge, or find no edge on a dark body
     ring_first = np.arange(len(outlines)) >= len(outlines) - len(shrunk)
+    unrefined = np.empty((0, 4, 2))
     if refine and len(outlines):
-        outlines, ok = _refine(grey, outlines, ring_first)
-        outlines = outlines[ok]
+        refined, ok = _refine(grey, outlines, ring_first)
+        outlines, unrefined = refined[ok], outlines[~ok]
     # a tag with a white margin shows its outline, its white square and its margin's
     # outer edge (taken for a larger square): the squares count only where no outline is
     squares = squares[~_over(squares, outlines)]
     if refine and len(squares):
-        squares, ok = _refine(grey, squares, np.ones(len(squares), dtype=bool))
-        squares = squares[ok]
+        refined, ok = _refine(grey, squares, np.ones(len(squares), dtype=bool))
+        squares, unrefined = refined[ok], np.concatenate([unrefined, squares[~ok]])
     quads = np.concatenate([outlines, squares])
+    if len(unrefined):
+        # edges smeared (block compression, strong blur): fit the whole tag instead
+        quads = np.concatenate([quads, _fitted(grey, unrefined[~_over(unrefined, quads)])])
     quads = quads[_side_lengths(quads).min(1) >= min_side_px]
     if len(quads) == 0:
         return []
     return _decode(grey, quads, codebook, max_errors, sigma)
+
+
+def _fitted(grey: NDArray[np.uint8], quads: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Corners of the quads (N, 4, 2) by the whole-tag model fit, one per tag, where the
+    fit converges within a cell of its start (:func:`gaptrack.tags.tagfit.fit_tag`)."""
+    out: list[NDArray[np.float64]] = []
+    for quad in quads:
+        if out and _over(quad[None], np.stack(out))[0]:
+            continue
+        fit = fit_tag(grey, quad)
+        cell = _side_lengths(quad[None]).min() / TAG_CELLS
+        if fit is not None and fit.converged and np.abs(fit.corners - quad).max() < cell:
+            out.append(fit.corners)
+    return np.stack(out) if out else np.empty((0, 4, 2))
 
 
 def _over(quads: NDArray[np.float64], others: NDArray[np.float64]) -> NDArray[np.bool_]:
@@ -876,8 +901,33 @@ def _decode(
     """Verify rings, read and decode bits of quads (N, 4, 2); de-duplicated detections.
 
     A quad whose ring is right but whose bits cannot be read safely is read once more
-    from cell values with the blur taken out (:func:`_deblurred_margins`).
+    from cell values with the blur taken out (:func:`_deblurred_margins`); one still
+    unread is fitted as a whole tag (:func:`_fitted`) and read again, since compression
+    can leave its edges a fraction of a cell off.
     """
+    reads, unread = _read_quads(grey, quads, codebook, max_errors, sigma)
+    if unread.size and reads:  # not another quad over a tag already read
+        unread = unread[~_over(quads[unread], np.stack([det.corners for det in reads]))]
+    fitted = _fitted(grey, quads[unread]) if unread.size else np.empty((0, 4, 2))
+    if len(fitted):
+        reads += _read_quads(grey, fitted, codebook, max_errors, sigma)[0]
+    kept: list[Detection] = []
+    for det in sorted(reads, key=lambda d: (d.quality, -d.hamming), reverse=True):
+        side = _side_lengths(det.corners[None]).mean()
+        if all(np.hypot(*(det.centre - o.centre)) > 0.5 * side for o in kept):
+            kept.append(det)
+    return sorted(kept, key=lambda d: d.tag_id)
+
+
+def _read_quads(
+    grey: NDArray[np.uint8],
+    quads: NDArray[np.float64],
+    codebook: Codebook,
+    max_errors: int | None,
+    sigma: float,
+) -> tuple[list[Detection], NDArray[np.int64]]:
+    """Safe reads of quads (N, 4, 2), plain or deblurred; and the indices of the quads
+    with a valid ring that neither read."""
     cells = _cell_means(grey, quads)
     black = cells[:, _RING_BLACK].mean(1)
     white = cells[:, _RING_WHITE].mean(1)
@@ -891,18 +941,14 @@ def _decode(
     reads = _reads(codebook, quads[idx], margin[idx], ring_wrong[idx], max_errors)
     unread = idx[np.setdiff1d(np.arange(len(idx)), [j for j, _ in reads])]
     # blur mixes cells only when they are small: larger ones are sampled well inside
-    unread = unread[_side_lengths(quads[unread]).min(1) < _DEBLUR_BELOW_PX]
-    if unread.size and reads:  # not another quad over a tag already read
-        unread = unread[~_over(quads[unread], np.stack([det.corners for _, det in reads]))]
-    if unread.size:
-        deblurred = _deblurred_margins(grey, quads[unread])
-        reads += _reads(codebook, quads[unread], deblurred, ring_wrong[unread], max_errors)
-    kept: list[Detection] = []
-    for _, det in sorted(reads, key=lambda r: (r[1].quality, -r[1].hamming), reverse=True):
-        side = _side_lengths(det.corners[None]).mean()
-        if all(np.hypot(*(det.centre - o.centre)) > 0.5 * side for o in kept):
-            kept.append(det)
-    return sorted(kept, key=lambda d: d.tag_id)
+    blurred = unread[_side_lengths(quads[unread]).min(1) < _DEBLUR_BELOW_PX]
+    if blurred.size and reads:  # not another quad over a tag already read
+        blurred = blurred[~_over(quads[blurred], np.stack([det.corners for _, det in reads]))]
+    if blurred.size:
+        deblurred = _deblurred_margins(grey, quads[blurred])
+        more = _reads(codebook, quads[blurred], deblurred, ring_wrong[blurred], max_errors)
+        reads += [(int(blurred[j]), det) for j, det in more]
+    return [det for _, det in reads], np.setdiff1d(unread, [j for j, _ in reads])
 
 
 def _reads(
