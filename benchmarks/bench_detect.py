@@ -42,7 +42,7 @@ from gaptrack.synth.benchset import (
 )
 from gaptrack.synth.presets import preset
 from gaptrack.tags.codebook import Codebook
-from gaptrack.tags.detect import detect
+from gaptrack.tags.detect import _decode, _noise_sigma, detect, to_grey
 from gaptrack.tags.track import track
 
 BINS = [(10, 14), (14, 20), (20, 30), (30, 60), (60, 1000)]
@@ -107,6 +107,44 @@ def hazard_table(result: dict) -> str:
                 if crossed else "-")
         lines.append(f"| {label} | {len(clear)} | {rec} | {rms:.3f} | {len(crossed)} | {xrec} |")
     lines.append(f"\nWrong IDs: **{result['wrong']}**.")
+    return "\n".join(lines)
+
+
+BREAKDOWN = {  # one hazard at a time, on every frame, beside dim exposure and defocus
+    "dim + defocus 0.5-1.5 px only": {},
+    "+ H.264 crf 28 on every frame": {"h264_fraction": 1.0, "crf": 28},
+    "+ H.264 crf 23 (FFmpeg's default) on every frame": {"h264_fraction": 1.0, "crf": 23},
+    "+ H.264 crf 18 on every frame": {"h264_fraction": 1.0, "crf": 18},
+    "+ a glint on every tag": {"specular_fraction": 1.0},
+}
+
+
+def hazard_breakdown(n_images: int, seed: int) -> str:
+    """Recall per hazard, and the recall of reading each tag at its true corners (the
+    reader's ceiling: what the frame still holds once the corners are right)."""
+    book = Codebook.named("master")
+    lines = ["| hazards | " + " | ".join(f"{lo}-{hi} px" if hi < 1000 else f">= {lo} px"
+                                         for lo, hi in BINS[1:]) + " | wrong IDs |",
+             "|---|" + "---|" * len(BINS)]
+    for name, extra in BREAKDOWN.items():
+        options = {"specular_fraction": 0.0, "crossed_fraction": 0.0, "h264_fraction": 0.0,
+                   **extra}
+        rows, wrong = [], 0
+        for image in hazard_images(n_images, SIZES, seed=seed, **options):
+            grey = to_grey(image.image)
+            matched, bad = _match(detect(grey, codebook=book), image)
+            wrong += bad
+            sigma = _noise_sigma(grey)
+            for k, det in enumerate(matched):
+                read = _decode(grey, image.corners[k][None], book, None, sigma)
+                truth_read = any(d.tag_id == image.tag_ids[k] for d in read)
+                rows.append((image.min_side_px[k], det is not None, truth_read))
+        cells = []
+        for lo, hi in BINS[1:]:
+            sel = [r for r in rows if lo <= r[0] < hi]
+            cells.append(f"{np.mean([r[1] for r in sel]):.0%} ({np.mean([r[2] for r in sel]):.0%})"
+                         f" of {len(sel)}" if sel else "-")
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {wrong} |")
     return "\n".join(lines)
 
 
@@ -297,6 +335,9 @@ def quality(n_acc: int, n_free: int) -> None:
     for bits in (10, 12):
         print(f"\n### Hazard set ({bits}-bit)\n")
         print(hazard_table(hazard_accuracy(max(n_acc // 4, 5), seed=6, bit_depth=bits)))
+    print(f"\n### Where the misses come from ({max(n_acc // 20, 5)} frames per row; in "
+          "brackets: read at the true corners)\n")
+    print(hazard_breakdown(max(n_acc // 20, 5), seed=21))
     fp, n = hazard_false_positives(n_free)
     print(f"\n{fp} detections in {n} tag-free hazard frames (dark insect bodies, legs, "
           "textured ground, dim, blurred).")

@@ -290,8 +290,8 @@ def test_batches_stay_within_opencvs_image_height(trial_frames, monkeypatch):
     done = _count_batched(monkeypatch)
     real = module._decode
     rows = []
-    monkeypatch.setattr(module, "_decode", lambda grey, *a: rows.append(grey.shape[0])
-                        or real(grey, *a))
+    monkeypatch.setattr(module, "_decode", lambda grey, *a, **k: rows.append(grey.shape[0])
+                        or real(grey, *a, **k))
     side = max(np.ptp(d.corners[:, 1]) for ds in expected for d in ds)
     monkeypatch.setattr(module, "_REMAP_ROWS", int(2 * (3 * side + 60)))
     out = list(track(trial_frames[:12], batch_frames=4))

@@ -791,9 +791,11 @@ def _verify(
     max_errors: int | None,
     refine: bool,
     sigma: float,
+    whole_fit: bool = True,
 ) -> list[Detection]:
     """Ring test, refinement and decoding of candidate quads (N, 4, 2) of ``grey``;
-    ``white`` (N,) marks those found as a white square (see :func:`_candidates`)."""
+    ``white`` (N,) marks those found as a white square (see :func:`_candidates`);
+    ``whole_fit``: fit the tags whose edges fail as a whole (:func:`_fitted`)."""
     if len(quads) == 0:
         return []
     plausible = _plausible(grey, quads)
@@ -820,13 +822,13 @@ def _verify(
         refined, ok = _refine(grey, squares, np.ones(len(squares), dtype=bool))
         squares, unrefined = refined[ok], np.concatenate([unrefined, squares[~ok]])
     quads = np.concatenate([outlines, squares])
-    if len(unrefined):
+    if len(unrefined) and whole_fit:
         # edges smeared (block compression, strong blur): fit the whole tag instead
         quads = np.concatenate([quads, _fitted(grey, unrefined[~_over(unrefined, quads)])])
     quads = quads[_side_lengths(quads).min(1) >= min_side_px]
     if len(quads) == 0:
         return []
-    return _decode(grey, quads, codebook, max_errors, sigma)
+    return _decode(grey, quads, codebook, max_errors, sigma, whole_fit)
 
 
 def _fitted(grey: NDArray[np.uint8], quads: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -897,6 +899,7 @@ def _decode(
     codebook: Codebook,
     max_errors: int | None,
     sigma: float,
+    whole_fit: bool = True,
 ) -> list[Detection]:
     """Verify rings, read and decode bits of quads (N, 4, 2); de-duplicated detections.
 
@@ -908,7 +911,8 @@ def _decode(
     reads, unread = _read_quads(grey, quads, codebook, max_errors, sigma)
     if unread.size and reads:  # not another quad over a tag already read
         unread = unread[~_over(quads[unread], np.stack([det.corners for det in reads]))]
-    fitted = _fitted(grey, quads[unread]) if unread.size else np.empty((0, 4, 2))
+    fitted = (_fitted(grey, quads[unread]) if unread.size and whole_fit
+              else np.empty((0, 4, 2)))
     if len(fitted):
         reads += _read_quads(grey, fitted, codebook, max_errors, sigma)[0]
     kept: list[Detection] = []

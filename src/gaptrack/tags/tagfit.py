@@ -52,7 +52,7 @@ _LEVELS = np.concatenate([_BLACK.ravel()[:, None], _WHITE.ravel()[:, None],
                           np.eye(_N * _N)[:, _FREE.ravel()]], axis=1)
 _N_LEVELS = _LEVELS.shape[1]
 _REACH = 0.6  # pixels used: within this many cells outside the tag, cells
-_MAX_PIXELS = 1600  # a larger tag is sampled on a coarser pixel lattice
+_MAX_PIXELS = 4000  # a larger tag is sampled on a coarser pixel lattice
 _STEP = 0.02  # finite-difference step of the corners, px
 _SIGMA_PX = (0.3, 3.0)  # blur sigmas the fit may take, px
 _CONVERGED = 0.002  # largest corner step at which the fit stops, px
@@ -154,8 +154,8 @@ def _pixels(grey: NDArray, quad: NDArray[np.float64]
     lo = np.maximum(np.floor(quad.min(0)) - 0.2 * np.ptp(quad, axis=0), 0).astype(int)
     hi = np.minimum(np.ceil(quad.max(0)) + 0.2 * np.ptp(quad, axis=0),
                     [width - 1, height - 1]).astype(int)
-    area = max(1, (hi[0] - lo[0] + 1) * (hi[1] - lo[1] + 1))
-    stride = max(1, int(np.ceil(np.sqrt(area / (2.0 * _MAX_PIXELS)))))
+    area = cv2.contourArea(quad.astype(np.float32)) * ((TAG_CELLS + 2 * _REACH) / TAG_CELLS) ** 2
+    stride = max(1, int(np.ceil(np.sqrt(area / _MAX_PIXELS))))
     ys, xs = np.mgrid[lo[1]:hi[1] + 1:stride, lo[0]:hi[0] + 1:stride]
     x, y = xs.ravel().astype(np.float64), ys.ravel().astype(np.float64)
     u, v = _cells(quad, x, y)

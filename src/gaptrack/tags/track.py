@@ -38,6 +38,12 @@ start (one step or several ahead), so its corners agree with full-frame detectio
 within the refinement's convergence: a median of 0.02 px, up to about 0.15 px on
 strongly foreshortened tags, where the fit converges slowly (on the benchmark's lateral
 camera; both are then as close to the true corners, 0.06 px on average).
+
+Following and window searches leave out the full-frame detector's whole-tag fit (for
+tags whose edges fail, :mod:`gaptrack.tags.tagfit`); the full-frame searches keep it.
+In a tracked video the frames where a followed tag fails are mostly frames where
+something crosses it, which no fit mends: on the realistic studio animal trial the fit
+made tracking three times slower for 71 rather than 69 detections in 90 frames.
 """
 
 from __future__ import annotations
@@ -312,7 +318,9 @@ def _follow_batch(
     quads, ok = _refine(stack, quads, np.ones(len(quads), dtype=bool), max_ring_passes=8)
     quads = quads[ok & (_side_lengths(quads).min(1) >= min_side_px)]
     per_frame: list[list[Detection]] = [[] for _ in range(keep)]
-    for d in _decode(stack, quads, book, max_errors, levels.sigma) if len(quads) else []:
+    decoded = (_decode(stack, quads, book, max_errors, levels.sigma, whole_fit=False)
+               if len(quads) else [])
+    for d in decoded:
         j = int(d.centre[1] // rows)
         if not 0 <= j < keep:
             continue  # drifted out of the stack: its frame misses the tag
@@ -361,7 +369,7 @@ def _follow(
                              max_ring_passes=8)
         quads = quads[ok & (_side_lengths(quads).min(1) >= min_side_px)]
         if len(quads):
-            found = _decode(grey, quads, book, max_errors, levels.sigma)
+            found = _decode(grey, quads, book, max_errors, levels.sigma, whole_fit=False)
     lost = [k for k, t in enumerate(ids) if t not in {d.tag_id for d in found}]
     if lost:
         windows = []
@@ -391,7 +399,8 @@ def _search_windows(grey: NDArray[np.uint8], windows: list[tuple[int, int, int, 
     quads = np.concatenate([q + np.array([u0, v0], dtype=np.float64)
                             for (q, _), (u0, v0, _, _) in zip(found, windows, strict=True)])
     white = np.concatenate([w for _, w in found])
-    return _verify(grey, quads, white, book, min_side_px, max_errors, refine, levels.sigma)
+    return _verify(grey, quads, white, book, min_side_px, max_errors, refine, levels.sigma,
+                   whole_fit=False)
 
 
 def _search_changes(frame: NDArray, reference: NDArray[np.uint8], levels: _Levels,
