@@ -285,8 +285,12 @@ def _image_sizes(text: str | None, n: int) -> list[tuple[int, int]] | None:
 
 
 def _print_report(cals) -> None:
+    if any(c.mirrored for c in cals):
+        typer.echo("the object frame is left-handed (mirrored): the cameras work in its "
+                   "reflection y -> -y; coefficients, centres and exports are in your frame, "
+                   "poses in the right-handed frame (docs/calibration.md)")
     for c in cals:
-        centre = ", ".join(f"{v:.4f}" for v in c.camera.centre)
+        centre = ", ".join(f"{v:.4f}" for v in c.centre)
         worst = "; ".join(f"{lab} {r:.2f} px" for lab, r in c.worst_points())
         typer.echo(f"{c.camera.name}: RMSE {c.rmse_px:.3f} px over {c.n_points} points "
                    f"({len(c.outliers)} flagged), cond {c.condition_number:.3g}, "
@@ -312,8 +316,9 @@ def calibrate(
         Path | None, typer.Option(help="DLTdv camera profiles to undistort the points.")
     ] = None,
     estimate_distortion: Annotated[
-        bool, typer.Option(help="Estimate lens distortion (default for images).")
-    ] = True,
+        bool | None, typer.Option(help="Estimate lens distortion (default for images and for "
+                                       "points without --profiles).")
+    ] = None,
     distortion: Annotated[
         str | None, typer.Option(help="Terms to estimate, e.g. k1,k2,p1,p2 (images) or all.")
     ] = None,
@@ -342,13 +347,15 @@ def calibrate(
         profs = read_profiles(profiles, n_cameras=uv.shape[1]) if profiles else None
         cals = cal.calibrate_points(
             xyz, uv, profiles=profs, image_sizes=_image_sizes(image_size, uv.shape[1]),
-            estimate_distortion=estimate_distortion and profs is None)
+            estimate_distortion=profs is None if estimate_distortion is None
+            else estimate_distortion)
     else:
         if not inputs:
             raise typer.BadParameter("give one image or video per camera, or --points")
         kwargs = {} if terms is None else {"distortion_terms": terms}
         cals = cal.calibrate_images(load_object(object_), {p.stem: p for p in inputs},
-                                    estimate_distortion=estimate_distortion, **kwargs)
+                                    estimate_distortion=estimate_distortion is not False,
+                                    **kwargs)
     cal.write_calibration(cals, output, force=force)
     if as_json:
         typer.echo(json.dumps(cal.report(cals)))
@@ -375,14 +382,15 @@ def dlt_export(
     force: Annotated[bool, typer.Option("--force", help="Overwrite the outputs.")] = False,
 ) -> None:
     """Write a calibration's 11 DLT coefficients per camera for DLTdv/easyWand/Argus."""
-    from gaptrack.calibration.calibrate import export_dlt, read_calibration
+    from gaptrack.calibration.calibrate import export_dlt, read_calibration, read_mirrored
     from gaptrack.io.atomic import check_writable
 
     check_writable(output, force=force)
     if profiles is not None:
         check_writable(profiles, force=force)
     cameras = read_calibration(calibration)
-    export_dlt(cameras, output, convention=_convention(convention), profiles_path=profiles)
+    export_dlt(cameras, output, convention=_convention(convention), profiles_path=profiles,
+               mirrored=read_mirrored(calibration))
     typer.echo(f"wrote {len(cameras)} cameras to {output}")
 
 

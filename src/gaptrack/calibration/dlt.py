@@ -11,6 +11,12 @@ are only meaningful together with the pixel convention of the points they were f
 to: gaptrack's (docs/conventions.md) here; :mod:`gaptrack.calibration.formats` converts
 those of DLTdv, easyWand and Argus files.
 
+Mirrored (left-handed) object frames: the coefficients of DLTdv, easyWand and Argus may
+map a left-handed object frame (e.g. a wand frame) to the image; such a camera has no
+``K [R | t]`` with a proper rotation. :data:`MIRROR` (``y`` negated) takes such a frame to
+gaptrack's right-handed working frame, :func:`reflect_coefs` re-expresses coefficients
+for it, and :func:`is_mirrored` tells the two apart from points seen in front of the camera.
+
 RMSE follows DLTdv/easyWand (``dlt_computeCoefficients.m``, ``mdlt_computeCoefficients.m``):
 the root mean square over both coordinates of every used point,
 ``sqrt(sum(du**2 + dv**2) / (2 N))``.
@@ -39,8 +45,12 @@ PLANARITY_TOL = 1e-3
 coplanar (or collinear) for the DLT."""
 
 MAX_CONDITION = 1e12
-_REJECTION_ROUNDS = 5
 """Condition numbers of the normalised system above this mean a degenerate configuration."""
+_REJECTION_ROUNDS = 5
+
+MIRROR = np.diag([1.0, -1.0, 1.0])
+"""The reflection between a mirrored (left-handed) object frame and gaptrack's right-handed
+working frame: ``y`` negated, ``x`` and ``z`` (usually up) kept. Its own inverse."""
 
 
 def _as_array(points: ArrayLike, dim: int, what: str) -> NDArray[np.float64]:
@@ -77,6 +87,36 @@ def dlt_project(coefs: ArrayLike, points: ArrayLike) -> NDArray[np.float64]:
     h = pts @ P[:, :3].T + P[:, 3]
     with np.errstate(divide="ignore", invalid="ignore"):
         return h[..., :2] / h[..., 2:]
+
+
+def reflect_coefs(coefs: ArrayLike) -> NDArray[np.float64]:
+    """The coefficients (11,) or (11, C) of the same cameras for the object frame reflected
+    by :data:`MIRROR`: ``L2``, ``L6`` and ``L10`` (those of ``y``) negated. Its own inverse."""
+    c = np.array(coefs, dtype=float)
+    if c.shape[:1] != (11,) or c.ndim > 2:
+        raise GeometryError(f"DLT coefficients must have shape (11,) or (11, C), got {c.shape}")
+    c[[1, 5, 9]] *= -1.0
+    return c
+
+
+def is_mirrored(coefs: ArrayLike, points: ArrayLike) -> bool:
+    """Whether 11 DLT coefficients (gaptrack pixels) see a mirrored object frame.
+
+    With ``P = lambda K [R | t]`` the sign of ``det(P[:, :3])`` is that of
+    ``lambda det(R)``, and the homogeneous ``w = P[2] @ (X, 1)`` of a point in front of
+    the camera has the sign of ``lambda``: the frame is mirrored (``det(R) = -1``, no
+    proper rotation) when the two signs differ. A lower-left pixel origin mirrors the
+    image and flips the answer the same way, so the pixels must be gaptrack's.
+
+    Parameters
+    ----------
+    coefs : (11,) array
+    points : (M, 3) array
+        Object points that lie in front of the camera (the median sign decides).
+    """
+    P = dlt_matrix(coefs)
+    w = np.c_[_as_array(points, 3, "points"), np.ones(len(points))] @ P[2]
+    return bool(np.sign(np.linalg.det(P[:, :3])) * np.median(np.sign(w)) < 0)
 
 
 def _point_pairs(object_points: ArrayLike, image_points: ArrayLike
@@ -258,7 +298,8 @@ def decompose_dlt(
                 "the points lie behind the camera: the image frame of these coefficients is "
                 "mirrored relative to the world frame",
                 hint="DLTdv/easyWand/Argus coefficients have a lower-left origin; convert "
-                "them with gaptrack.calibration.formats.coefs_to_gaptrack")
+                "them with gaptrack.calibration.formats.coefs_to_gaptrack (a left-handed "
+                "object frame: reflect it with gaptrack.calibration.dlt.reflect_coefs)")
     return K, R, t
 
 

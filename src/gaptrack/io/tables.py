@@ -112,7 +112,7 @@ tz float64 m | world-to-camera translation t[2]
 CAMERAS = TableSchema("cameras", "camera", _cols(_CAMERA_COLS))
 
 CALIBRATION = TableSchema("calibration", "calibrated camera", _cols(_CAMERA_COLS + "\n".join(
-    f"L{k} float64 - | DLT coefficient L{k} (gaptrack pixels: top-left origin)"
+    f"L{k} float64 - | DLT coefficient L{k} (gaptrack pixels: top-left origin; object frame)"
     for k in range(1, 12)) + """
 centre_x_m float64 m | camera centre x (calibration frame)
 centre_y_m float64 m | camera centre y
@@ -122,6 +122,7 @@ n_outliers int64 - | points flagged as misclicked or misdetected and left out
 rmse_px float64 px | RMS reprojection error over both coordinates (DLTdv/easyWand definition)
 condition_number float64 - | condition number of the normalised linear DLT system
 source string - | images (tagged object) or points (digitised)
+mirrored bool - | left-handed object frame: the camera model (r11..tz) maps its reflection y -> -y
 """))
 
 DETECTIONS = TableSchema("detections", "tag detected in one frame of one camera", _cols(
