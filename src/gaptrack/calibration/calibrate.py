@@ -39,8 +39,8 @@ from gaptrack.calibration.dlt import (
     dlt_from_camera,
     fit_dlt,
     is_mirrored,
-    reflect_coefs,
     refine,
+    reflect_coefs,
 )
 from gaptrack.calibration.formats import (
     CameraProfile,
@@ -175,8 +175,8 @@ def _handedness(names: Sequence[str], mirrored: Sequence[bool], *, imported: boo
     right = [n for n, m in zip(names, mirrored, strict=True) if not m]
     what = "coefficients" if imported else "points"
     raise GeometryError(
-        f"the cameras disagree on the handedness of the object frame: {', '.join(left)} "
-        f"see it mirrored (left-handed), {', '.join(right)} right-handed",
+        "the cameras disagree on the handedness of the object frame: mirrored "
+        f"(left-handed) for {', '.join(left)}, right-handed for {', '.join(right)}",
         hint=f"the {what} of one side are probably in another pixel convention (e.g. a "
         "top-left instead of DLTdv's lower-left origin); a mirrored object frame mirrors "
         "every camera alike")
