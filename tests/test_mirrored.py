@@ -234,12 +234,14 @@ def test_real_wand_both_handednesses_reach_easywand(wand, tmp_path, frame, extra
     assert report["mirrored"] is (frame != "given")
     xyz, uv = read_calibration_points(objects[frame], folder / "image_points.csv")
     seen = (np.isfinite(xyz).all(axis=1)[:, None] & np.isfinite(uv).all(axis=2)).sum(axis=0)
+    original = report if frame == "given" else _calibrate(
+        folder, objects["given"], tmp_path / "given.parquet", *extra)
     for k, cam in enumerate(report["cameras"]):
         assert cam["n_points"] == seen[k]  # every finite point used
-        if extra:
-            assert cam["rmse_px"] <= reported[k] + 0.02
-        else:
+        assert cam["rmse_px"] <= reported[k] + 0.02
+        if not extra:
             assert abs(cam["rmse_px"] - reported[k]) <= 0.025  # MDLT vs DLT, test_dlt.py
+        assert cam["rmse_px"] == pytest.approx(original["cameras"][k]["rmse_px"], abs=1e-9)
 
 
 def test_real_wand_mirrored_reconstruction_in_the_users_frame(wand, tmp_path):
