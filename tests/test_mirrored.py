@@ -176,6 +176,24 @@ def test_right_handed_import_is_unchanged(tmp_path):
         np.testing.assert_allclose(b.camera.t, a.t, atol=1e-9)
 
 
+def test_single_camera_import_judges_at_the_origin(tmp_path):
+    cams, _, _ = _rig(9)
+    path = tmp_path / "one_dltCoefs.csv"
+    np.savetxt(path, reflect_coefs(dlt_from_camera(cams[0]))[:, None], delimiter=",")
+    (back,) = import_dlt(path, image_sizes=[(W, H)], convention="dltdv8")
+    assert back.mirrored
+    np.testing.assert_allclose(back.centre, cams[0].centre @ MIRROR, atol=1e-9)
+
+
+def test_singular_imported_coefficients_are_a_clear_error(tmp_path):
+    path = tmp_path / "bad_dltCoefs.csv"
+    coefs = np.zeros((11, 2))
+    coefs[[0, 4]] = 1.0
+    np.savetxt(path, coefs, delimiter=",")
+    with pytest.raises(GeometryError, match="singular"):
+        import_dlt(path, image_sizes=[(W, H)] * 2)
+
+
 def test_cameras_disagreeing_on_handedness_are_named():
     _, xyz, uv = _rig(11)
     uv[:, 1, 1] = H + 1 - uv[:, 1, 1]  # camera 2 in a top-left convention

@@ -450,15 +450,17 @@ def import_dlt(path: str | Path, *, image_sizes: Sequence[tuple[int, int]],
 def _viewed_point(coefs: NDArray[np.float64], image_sizes: Sequence[tuple[int, int]]
                   ) -> NDArray[np.float64]:
     """The point (1, 3) nearest (least squares) to the lines through each camera's centre
-    and image centre (gaptrack pixels), or the origin for a single camera."""
+    and image centre (gaptrack pixels), or the origin for a single camera. (A singular
+    camera gives some line here and its error in :func:`camera_from_dlt`.)"""
     if coefs.shape[1] < 2:
         return np.zeros((1, 3))
     A, b = np.zeros((3, 3)), np.zeros(3)
     for k, (width, height) in enumerate(image_sizes):
         P = np.append(coefs[:, k], 1.0).reshape(3, 4)
-        centre = -np.linalg.solve(P[:, :3], P[:, 3])
-        d = np.linalg.solve(P[:, :3], [(width - 1) / 2, (height - 1) / 2, 1.0])
-        d /= np.linalg.norm(d)
+        centre, d = np.linalg.lstsq(P[:, :3], np.c_[-P[:, 3], [(width - 1) / 2,
+                                                               (height - 1) / 2, 1.0]],
+                                    rcond=None)[0].T
+        d /= max(np.linalg.norm(d), np.finfo(float).tiny)
         proj = np.eye(3) - np.outer(d, d)
         A += proj
         b += proj @ centre
