@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -307,3 +308,72 @@ def test_real_wand_one_camera_in_another_pixel_convention(wand, tmp_path):
     assert "mirrored (left-handed) for cam3, right-handed for cam1, cam2, cam4" in lines[0]
     assert lines[1].startswith("hint:") and "lower-left" in lines[1]
     assert not (tmp_path / "c.parquet").exists()
+
+
+# ------------------------------------------------------------ poses: the track frame
+
+
+@settings(max_examples=40, deadline=None)
+@given(origin=st.lists(st.floats(-1, 1), min_size=3, max_size=3),
+       yaw_deg=st.floats(-180, 180), s=st.floats(-1, 1), h=st.floats(-1, 1))
+def test_track_placed_in_a_mirrored_frame_keeps_origin_direction_and_up(origin, yaw_deg,
+                                                                          s, h):
+    """[track] given in the user's (left-handed) frame: in the working frame the track has
+    the same origin, +x direction and z, and is right-handed."""
+    from gaptrack.config import TrackPlacement
+
+    user = TrackPlacement(np.array(origin), np.radians(yaw_deg))
+    working = user.reflected()
+    a = np.radians(yaw_deg)
+    point_user = np.array(origin) + s * np.array([np.cos(a), np.sin(a), 0.0]) + [0, 0, h]
+    np.testing.assert_allclose(working.to_track(point_user @ MIRROR), [s, 0.0, h],
+                               atol=1e-12)
+    assert np.linalg.det(working.R) == pytest.approx(1.0)
+    np.testing.assert_allclose(working.reflected().origin, user.origin)
+
+
+def test_reconstruct_with_a_mirrored_calibration_gives_the_same_track_frame_poses(tmp_path):
+    """The animal sample calibrated as usual, and the same calibration in a left-handed
+    user frame (y negated) with its [track] placed in that frame: `reconstruct` gives the
+    same poses in the track frame."""
+    from pathlib import Path
+
+    from gaptrack.calibration import calibrate_images, load_object
+    from gaptrack.io.media import VideoWriter, iter_frames
+    from gaptrack.io.tables import BODY, read_table
+
+    folder = Path(__file__).resolve().parents[1] / "sample_videos" / "animal"
+    text = (folder / "session.toml").read_text().split("[[trial]]")[0]
+    text = text.replace('object = "calibration/object.toml"\nimages = "calibration/{camera}'
+                        '.png"\n', "").replace("[calibration]\n", "")
+    assert "origin_m = [0.066000, 0.096000, 0.000000]" in text
+    configs = {"right": text, "left": text.replace("0.096000", "-0.096000")}
+    cals = calibrate_images(load_object(folder / "calibration" / "object.toml"),
+                            {c: folder / "calibration" / f"{c}.png"
+                             for c in ("dorsal1", "dorsal2")})
+    calibrations = {
+        "right": cals,
+        "left": [dataclasses.replace(c, coefs=reflect_coefs(c.coefs), mirrored=True)
+                 for c in cals]}
+    videos = []
+    for cam in ("dorsal1", "dorsal2"):
+        frames = [f for i, (_, f) in enumerate(iter_frames(
+            folder / "trials" / "animal-gap0.8bl" / f"{cam}.mp4")) if 60 <= i < 66]
+        videos.append(tmp_path / f"{cam}.mp4")
+        with VideoWriter(videos[-1], 500.0, (frames[0].shape[1], frames[0].shape[0])) as w:
+            for f in frames:
+                w.write(f)
+    body = {}
+    for side in ("right", "left"):
+        config = tmp_path / f"{side}.toml"
+        config.write_text(configs[side])
+        cal = write_calibration(calibrations[side], tmp_path / f"{side}.parquet")
+        assert read_mirrored(cal) is (side == "left")
+        result = runner.invoke(app, ["reconstruct", *map(str, videos), "--config",
+                                     str(config), "--calibration", str(cal), "-o",
+                                     str(tmp_path / side), "--no-recording", "--jobs", "1"])
+        assert result.exit_code == 0, result.output
+        body[side] = read_table(tmp_path / side / "body.parquet", BODY)
+    assert (body["right"].n_cameras == 2).all()
+    cols = ["com_x_m", "com_y_m", "com_z_m", "yaw_deg", "pitch_deg", "roll_deg"]
+    np.testing.assert_allclose(body["left"][cols], body["right"][cols], atol=1e-9)

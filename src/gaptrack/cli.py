@@ -287,8 +287,8 @@ def _image_sizes(text: str | None, n: int) -> list[tuple[int, int]] | None:
 def _print_report(cals) -> None:
     if any(c.mirrored for c in cals):
         typer.echo("the object frame is left-handed (mirrored): the cameras work in its "
-                   "reflection y -> -y; coefficients, centres and exports are in your frame, "
-                   "poses in the right-handed frame (docs/calibration.md)")
+                   "reflection y -> -y; coefficients, centres, exports and [track] are in "
+                   "your frame, poses in the right-handed track frame (docs/calibration.md)")
     for c in cals:
         centre = ", ".join(f"{v:.4f}" for v in c.centre)
         worst = "; ".join(f"{lab} {r:.2f} px" for lab, r in c.worst_points())
@@ -462,6 +462,7 @@ def reconstruct(
     if scheduler is None:
         _start_workers(jobs, trials=not videos)
     from gaptrack.calibration import read_calibration
+    from gaptrack.calibration.calibrate import read_mirrored
     from gaptrack.config import load_config
     from gaptrack.io.atomic import check_writable
     from gaptrack.kinematics.classify import gap_length_warning
@@ -502,6 +503,7 @@ def reconstruct(
     for name in names + (["recording.rrd"] if recording else []):
         check_writable(output / name, force=force)
     cameras = read_calibration(calibration)
+    cfg = cfg.for_calibration(read_mirrored(calibration))
     gap_warning = "" if gap_length_m is None else gap_length_warning(
         gap_length_m, cfg.body.template.length_m)
     if gap_warning:  # before the long work

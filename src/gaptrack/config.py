@@ -55,7 +55,7 @@ import math
 import re
 import tomllib
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -88,6 +88,13 @@ class TrackPlacement:
     def rotation_to_track(self, R_cal: NDArray) -> NDArray:
         """A rotation expressed in the calibration frame, re-expressed in the track frame."""
         return self.R.T @ R_cal
+
+    def reflected(self) -> TrackPlacement:
+        """This placement, given in a mirrored (left-handed) calibration frame, in its
+        right-handed working frame (``y`` negated, ``gaptrack.calibration.dlt.MIRROR``):
+        origin ``y`` and yaw negated, so the track keeps its origin, its +x direction and
+        its z (up) and is right-handed."""
+        return replace(self, origin=self.origin * np.array([1.0, -1.0, 1.0]), yaw=-self.yaw)
 
 
 @dataclass(frozen=True)
@@ -123,6 +130,11 @@ class PipelineConfig:
 
     def offset(self, camera: str) -> int:
         return self.frame_offsets.get(camera, 0)
+
+    def for_calibration(self, mirrored: bool) -> PipelineConfig:
+        """This config for a calibration whose object frame is ``mirrored`` (or not): the
+        track placement in the calibration's working frame (:meth:`TrackPlacement.reflected`)."""
+        return replace(self, track=self.track.reflected()) if mirrored else self
 
 
 _HEADER = re.compile(r"^\s*(\[\[?)([^\[\]]+)\]\]?\s*(?:#.*)?$")

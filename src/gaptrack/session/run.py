@@ -24,7 +24,7 @@ from typing import Any
 import pandas as pd
 
 from gaptrack import __version__
-from gaptrack.calibration.calibrate import calibrate_images, write_calibration
+from gaptrack.calibration.calibrate import calibrate_images, read_mirrored, write_calibration
 from gaptrack.calibration.objects import OBJECT_DIR, load_object
 from gaptrack.config import PipelineConfig
 from gaptrack.errors import ConfigError, GaptrackError, InputError
@@ -232,10 +232,11 @@ def reconstruct_session(config: PipelineConfig, out: str | Path, *,
             try:
                 cal = Path(calibration) if calibration is not None else session_calibration(
                     config, out, force=force)
+                working = config.for_calibration(read_mirrored(cal))  # track placement
             except GaptrackError as err:
                 _log.error("calibration failed: %s", err)
                 raise
-            tasks = [TrialTask(config, t, cal, out / t.name, force, recording, inner)
+            tasks = [TrialTask(working, t, cal, out / t.name, force, recording, inner)
                      for t in config.trials]
             reports: dict[str, TrialReport] = {}
             try:
