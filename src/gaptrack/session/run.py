@@ -29,6 +29,7 @@ from gaptrack.calibration.objects import OBJECT_DIR, load_object
 from gaptrack.config import PipelineConfig
 from gaptrack.errors import ConfigError, GaptrackError, InputError
 from gaptrack.io.atomic import check_writable, folder_lock, remove_partials
+from gaptrack.io.tables import CALIBRATION as CALIBRATION_TABLE
 from gaptrack.io.tables import SESSION, TRIAL, read_table, write_table
 from gaptrack.session.cache import (
     PENDING,
@@ -96,7 +97,7 @@ def session_calibration(config: PipelineConfig, out: Path, *, force: bool) -> Pa
     images = {c: base / str(spec["images"]).format(camera=c) for c in config.cameras}
     obj = _object_file(base, str(spec["object"]))
     key = stage_key("calibration", {c: file_digest(p) for c, p in images.items()},
-                    file_digest(obj))
+                    file_digest(obj), CALIBRATION_TABLE.names)  # a new column: recalibrate
     manifest = Manifest.read(out)
     if not force and manifest.up_to_date("calibration", key):
         _log.info("calibration: cached (%s)", out / CALIBRATION)
