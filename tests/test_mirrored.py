@@ -236,16 +236,20 @@ def wand(real_data, tmp_path):
 
 
 def _calibrate(folder, obj, target, *extra):
+    """``gaptrack calibrate`` of the wand points with its profiles (unless ``extra`` gives
+    --image-size), its JSON report."""
+    profiles = [] if "--image-size" in extra else [
+        "--profiles", str(folder / "camera_profiles.txt")]
     result = runner.invoke(app, [
         "calibrate", "--object", str(obj), "--points", str(folder / "image_points.csv"),
-        "--profiles", str(folder / "camera_profiles.txt"), "-o", str(target), "--json",
-        "--force", *extra])
+        *profiles, "-o", str(target), "--json", "--force", *extra])
     assert result.exit_code == 0, result.output
     return json.loads(result.stdout)
 
 
 @pytest.mark.parametrize("frame", ["given", "x", "z"])
-@pytest.mark.parametrize("extra", [(), ("--estimate-distortion",)])
+@pytest.mark.parametrize("extra", [(), ("--estimate-distortion",),
+                                   ("--image-size", "2560x1600")])
 def test_real_wand_both_handednesses_reach_easywand(wand, tmp_path, frame, extra):
     folder, objects = wand
     reported = json.loads((folder / "reported.json").read_text())["dlt_rmse_px"]
@@ -258,8 +262,8 @@ def test_real_wand_both_handednesses_reach_easywand(wand, tmp_path, frame, extra
     for k, cam in enumerate(report["cameras"]):
         assert cam["n_points"] == seen[k]  # every finite point used
         assert cam["rmse_px"] <= reported[k] + 0.02
-        if not extra:
-            assert abs(cam["rmse_px"] - reported[k]) <= 0.025  # MDLT vs DLT, test_dlt.py
+        if not extra:  # with the profiles, as easyWand: its MDLT vs the DLT, test_dlt.py
+            assert abs(cam["rmse_px"] - reported[k]) <= 0.025
         assert cam["rmse_px"] == pytest.approx(original["cameras"][k]["rmse_px"], abs=1e-9)
 
 
@@ -276,6 +280,10 @@ def test_real_wand_mirrored_reconstruction_in_the_users_frame(wand, tmp_path):
         coefs_file = tmp_path / f"{frame}_dltCoefs.csv"
         result = runner.invoke(app, ["dlt", "export", str(target), "-o", str(coefs_file)])
         assert result.exit_code == 0, result.output
+        back = runner.invoke(app, ["dlt", "import", str(coefs_file), "--image-size",
+                                   "2560x1600", "-o", str(tmp_path / f"{frame}-back.parquet")])
+        assert back.exit_code == 0, back.output
+        assert ("left-handed" in back.output) is (frame != "given")
         xyz, uv = read_calibration_points(objects[frame], folder / "image_points.csv")
         und = np.stack([p.undistort(uv[:, k]) for k, p in enumerate(profiles)], axis=1)
         dltdv = _dltdv_reconstruct(np.loadtxt(coefs_file, delimiter=","), und)

@@ -417,7 +417,9 @@ def dlt_import(
                       convention=_convention(convention),
                       profiles=read_profiles(profiles, n_cameras=n) if profiles else None)
     write_calibration(cals, output, force=force)
-    typer.echo(f"wrote {len(cals)} cameras to {output}")
+    mirrored = " (left-handed object frame: mirrored, docs/calibration.md)" if any(
+        c.mirrored for c in cals) else ""
+    typer.echo(f"wrote {len(cals)} cameras to {output}{mirrored}")
 
 
 def _convention(name: str) -> str:
