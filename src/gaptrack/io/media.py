@@ -1,5 +1,17 @@
-"""Frames in and out: images through OpenCV, videos through PyAV (FFmpeg), with clear
-errors.
+"""Frames in and out: one media interface over images, videos and high-speed recordings.
+
+A camera's frames may come as
+
+* one image (OpenCV): one frame, index 0;
+* a video (PyAV, FFmpeg): MP4, AVI, MOV, ...;
+* a folder of numbered image files (:mod:`gaptrack.io.sequence`);
+* a Photron ``.mraw`` with its ``.cihx``/``.cih`` header (:mod:`gaptrack.io.mraw`);
+* a Phantom ``.cine`` file (:mod:`gaptrack.io.cine`).
+
+:func:`probe` and :func:`iter_frames` dispatch on the path (a folder, then the suffix),
+so every command that takes a video takes the others. Frames are handed over as stored:
+uint8, or uint16 holding the stored values of 10-, 12- or 16-bit data (a 12-bit frame
+holds 0..4095, not scaled to 16 bits); :attr:`MediaInfo.bit_depth` says which.
 
 Images are read exactly as stored (grey or colour, uint8 or uint16). Video frames are
 handed over as their stored luma plane: no colour conversion, which would cost as much
@@ -11,7 +23,10 @@ Frame indices of a video come from its presentation timestamps: a high-speed cam
 drops frames leaves jumps in the timestamps, and the frames after a jump keep their true
 index (``round((pts - first_pts) / frame_period)``) rather than shifting down. The
 timestamps are read from the container's packets (PyAV, nothing decoded); a container
-without usable timestamps is indexed frame by frame.
+without usable timestamps is indexed frame by frame. In an image sequence a missing frame
+number is a dropped frame in the same way. MRAW and CINE files report the camera's
+trigger as :attr:`MediaInfo.trigger_frame`, which aligns the cameras of a trial
+(:func:`gaptrack.reconstruct.run.align_to_triggers`).
 """
 
 from __future__ import annotations
@@ -25,28 +40,41 @@ from pathlib import Path
 from typing import TypeVar
 
 import av
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from gaptrack.errors import ConfigError, InputError
+from gaptrack.io import cine, mraw, sequence
 from gaptrack.io.atomic import atomic_path
+from gaptrack.io.images import IMAGE_SUFFIXES, is_image, read_image, to_grey
 
 T = TypeVar("T")
 
-IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm", ".webp"}
+RECORDING_SUFFIXES = mraw.SUFFIXES | cine.SUFFIXES
+"""File endings of high-speed camera recordings read here rather than by FFmpeg."""
+
+__all__ = ["IMAGE_SUFFIXES", "RECORDING_SUFFIXES", "MediaInfo", "VideoWriter", "is_image",
+           "iter_frames", "keyframe_segments", "media_files", "probe", "probe_all",
+           "read_image", "set_decode_threads", "to_grey"]
 
 
 @dataclass(frozen=True)
 class MediaInfo:
-    """What a media file holds: frame count (1 for an image), rate and size.
+    """What a camera's media holds: frame count (1 for an image), rate and size.
 
     ``n_frames`` counts frame indices from the first stored frame to the last, dropped
     ones included; ``dropped`` lists the indices with no stored frame (a video whose
-    timestamps jump) and ``fps`` is the stream's rate from its timestamps. ``keyframes``
-    are the indices a decoder can start from (:func:`keyframe_segments`); empty when the
-    video has no usable timestamps. ``codec`` and ``container`` are FFmpeg's names of the
-    video codec and the file format (``""`` for an image).
+    timestamps jump, a sequence whose numbers do) and ``fps`` is the stream's rate from
+    its timestamps or the recording's header (NaN for an image or a sequence: the
+    config's rate applies). ``keyframes`` are the indices a reader can start from
+    (:func:`keyframe_segments`): a video's keyframes, every stored frame of a sequence,
+    MRAW or CINE file; empty when a video has no usable timestamps. ``is_video``: more
+    than a single image. ``codec`` and ``container`` are FFmpeg's names of the video codec
+    and the file format, else the format's: ``sequence`` (codec: the image suffix),
+    ``mraw``, ``cine`` (codec ``raw``, ``p10`` or ``p12``); ``""`` for an image.
+    ``bit_depth`` is the bits the stored values use (8, 10, 12, 16; frames are uint16
+    above 8), ``trigger_frame`` the frame index of the camera's trigger where the file
+    records one (MRAW, CINE; it may lie outside ``0..n_frames - 1``).
     """
 
     path: Path
@@ -59,19 +87,23 @@ class MediaInfo:
     keyframes: tuple[int, ...] = ()
     codec: str = ""
     container: str = ""
+    bit_depth: int = 8
+    trigger_frame: int | None = None
 
     @property
     def n_dropped(self) -> int:
         return len(self.dropped)
 
     def dropped_summary(self, most: int = 10) -> str:
-        """``"N dropped frames (timestamps jump at frames a, b, ...)"``, or ``""``."""
+        """``"N dropped frames (timestamps jump at frames a, b, ...)"``, or ``""``
+        (``frame numbers jump`` for an image sequence)."""
         if not self.dropped:
             return ""
         gaps = [f for k, f in enumerate(self.dropped) if k == 0 or self.dropped[k - 1] != f - 1]
         shown = ", ".join(map(str, gaps[:most])) + (", ..." if len(gaps) > most else "")
         plural = "s" if self.n_dropped > 1 else ""
-        return f"{self.n_dropped} dropped frame{plural} (timestamps jump at frames {shown})"
+        what = "frame numbers" if self.container == "sequence" else "timestamps"
+        return f"{self.n_dropped} dropped frame{plural} ({what} jump at frames {shown})"
 
 
 @dataclass(frozen=True)
@@ -136,25 +168,9 @@ def _clock(path: Path) -> _Clock | None:
     return _Clock(fps, int(pts[0]), indices, indices[key], pts[key])
 
 
-def is_image(path: str | Path) -> bool:
-    return Path(path).suffix.lower() in IMAGE_SUFFIXES
-
-
-def read_image(path: str | Path) -> NDArray:
-    """Read one image unchanged (grey, colour, 8 or 16 bit); InputError if unreadable."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError("no such file", path=path)
-    data = np.fromfile(path, dtype=np.uint8)
-    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
-    if image is None:
-        raise InputError("not a readable image", path=path,
-                         hint="use PNG, TIFF, JPEG or another format OpenCV reads")
-    return image
-
-
 def probe(path: str | Path) -> MediaInfo:
-    """Frame count, rate and size of an image or video, checking that it can be read.
+    """Frame count, rate and size of an image, video, frame folder or recording, checking
+    that it can be read.
 
     Results are remembered per file version (path, size, modification time).
     """
@@ -172,10 +188,49 @@ def probe_all(paths: Iterable[str | Path]) -> list[MediaInfo]:
 
 
 @_per_file_version
+def _header(path: Path) -> sequence.Sequence | mraw.MrawHeader | cine.CineHeader | None:
+    """The scanned frame folder or recording header of ``path``; None for an image or a
+    video (FFmpeg's)."""
+    if path.is_dir():
+        return sequence.scan(path)
+    if mraw.is_mraw(path):
+        return mraw.read_header(path)
+    if cine.is_cine(path):
+        return cine.read_header(path)
+    return None
+
+
+def media_files(path: str | Path) -> list[Path]:
+    """The files a camera's media consists of: the file itself, a folder's frames, or an
+    MRAW file and its header (for content digests)."""
+    path = Path(path)
+    header = _header(path)
+    if isinstance(header, sequence.Sequence):
+        return list(header.files)
+    if isinstance(header, mraw.MrawHeader):
+        return [header.path, header.header]
+    return [path]
+
+
+@_per_file_version
 def _probe(path: Path) -> MediaInfo:
+    header = _header(path)
+    if isinstance(header, sequence.Sequence):
+        first = sequence.first_frame(header)
+        return MediaInfo(path, header.n_frames, float("nan"), first.shape[1], first.shape[0],
+                         True, tuple(header.dropped.tolist()), tuple(header.indices.tolist()),
+                         header.files[0].suffix.lower().lstrip("."), "sequence",
+                         8 * first.dtype.itemsize)
+    if isinstance(header, mraw.MrawHeader | cine.CineHeader):
+        kind = "mraw" if isinstance(header, mraw.MrawHeader) else "cine"
+        codec = f"p{header.bits}" if header.bits in (10, 12) else "raw"
+        return MediaInfo(path, header.n_frames, header.fps, header.width, header.height, True,
+                         (), tuple(range(header.n_frames)), codec, kind, header.bit_depth,
+                         header.trigger_frame)
     if is_image(path):
         image = read_image(path)
-        return MediaInfo(path, 1, float("nan"), image.shape[1], image.shape[0], False)
+        return MediaInfo(path, 1, float("nan"), image.shape[1], image.shape[0], False,
+                         bit_depth=8 * image.dtype.itemsize)
     with _open_video(path) as container:
         stream = container.streams.video[0]
         width, height = stream.codec_context.width, stream.codec_context.height
@@ -190,16 +245,17 @@ def _probe(path: Path) -> MediaInfo:
         if first is None:
             raise InputError("video holds no readable frame (empty, truncated or corrupt)",
                              path=path)
+        bits = 8 * _luma(first).dtype.itemsize
     clock = _clock(path)
     if clock is None:  # no usable timestamps: frames are counted, one packet each
         with _open_video(path) as container:
             n = sum(1 for packet in container.demux(container.streams.video[0])
                     if packet.size)
-        return MediaInfo(path, n, fps, width, height, True, **names)
+        return MediaInfo(path, n, fps, width, height, True, bit_depth=bits, **names)
     n = int(clock.indices[-1]) + 1
     dropped = np.setdiff1d(np.arange(n), clock.indices)
     return MediaInfo(path, n, clock.fps, width, height, True, tuple(dropped.tolist()),
-                     tuple(clock.keyframes.tolist()), **names)
+                     tuple(clock.keyframes.tolist()), bit_depth=bits, **names)
 
 
 def keyframe_segments(info: MediaInfo, min_frames: int) -> list[tuple[int, int | None]]:
@@ -209,7 +265,7 @@ def keyframe_segments(info: MediaInfo, min_frames: int) -> list[tuple[int, int |
     fewer), so the ranges can be decoded and processed independently, in parallel, at
     the cost of one seek each. The split depends only on the file, never on how many
     workers run. An image, or a video without keyframe timestamps, is one range,
-    ``(0, None)``: the whole file.
+    ``(0, None)``: the whole file. Every frame of a sequence or recording is a keyframe.
     """
     if int(min_frames) != min_frames or min_frames < 1:
         raise ConfigError(f"segments need at least one frame (got {min_frames})")
@@ -281,12 +337,14 @@ _LUMA_FORMATS = frozenset({"gray", "yuv420p", "yuvj420p", "yuv422p", "yuvj422p",
 
 def iter_frames(path: str | Path, start: int = 0,
                 stop: int | None = None) -> Iterator[tuple[int, NDArray]]:
-    """Yield ``(frame_index, grey_frame)`` for an image (one frame) or a video.
+    """Yield ``(frame_index, grey_frame)`` for an image (one frame), a video, a frame
+    folder or a recording.
 
-    A video's indices follow its timestamps, so they skip dropped frames (see the module
-    docstring). Frames are the stored luma (uint8, or uint16 for 16-bit grey); colour
-    images are converted to one channel. Only frames with ``start <= index < stop`` are
-    yielded; decoding starts at the keyframe before ``start``.
+    A video's indices follow its timestamps and a sequence's its frame numbers, so they
+    skip dropped frames (see the module docstring). Frames are the stored luma or grey
+    values (uint8, or uint16 for 10- to 16-bit data); colour images are converted to one
+    channel. Only frames with ``start <= index < stop`` are yielded; decoding starts at
+    the keyframe before ``start`` (a sequence or recording reads from ``start`` itself).
 
     Raises
     ------
@@ -294,6 +352,16 @@ def iter_frames(path: str | Path, start: int = 0,
         For a missing or unreadable file, or a video that cannot be decoded to its end.
     """
     path = Path(path)
+    header = _header(path)
+    if isinstance(header, sequence.Sequence):
+        yield from sequence.frames(header, start, stop)
+        return
+    if isinstance(header, mraw.MrawHeader):
+        yield from mraw.frames(header, start, stop)
+        return
+    if isinstance(header, cine.CineHeader):
+        yield from cine.frames(header, start, stop)
+        return
     if is_image(path):
         if start <= 0 and (stop is None or stop > 0):
             yield 0, to_grey(read_image(path), path)
@@ -343,19 +411,6 @@ def _decoded(path: Path, clock: _Clock | None, start: int, stop: int | None,
         except av.FFmpegError as err:
             where = f"after frame {index}" if index >= 0 else "at its first frame"
             raise InputError(f"video cannot be decoded {where} ({err})", path=path) from err
-
-
-def to_grey(image: NDArray, path: str | Path | None = None) -> NDArray:
-    """One-channel view of a grey, BGR or BGRA frame (dtype kept)."""
-    if image.ndim == 2:
-        return image
-    if image.ndim == 3 and image.shape[2] == 1:
-        return image[:, :, 0]
-    if image.ndim == 3 and image.shape[2] == 3:
-        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-    if image.ndim == 3 and image.shape[2] == 4:
-        return cv2.cvtColor(image, cv2.COLOR_BGRA2GRAY)
-    raise InputError(f"unsupported frame shape {image.shape}", path=path)
 
 
 class VideoWriter:
