@@ -133,7 +133,8 @@ def tags_print(
 @app.command()
 @reports_errors
 def detect(
-    inputs: Annotated[list[Path], typer.Argument(help="Images or videos (camera = file stem).")],
+    inputs: Annotated[list[Path], typer.Argument(
+        help="Images, videos, frame folders or MRAW/CINE files (camera = file stem).")],
     output: Annotated[
         Path | None, typer.Option("-o", "--output", help="detections.parquet to write.")
     ] = None,
@@ -226,6 +227,9 @@ def simulate(
         typer.Option("--antenna/--no-antenna", help="An antenna swinging over the tag."),
     ] = None,
     crf: Annotated[int | None, typer.Option(help="H.264 quality of the videos (0-51).")] = None,
+    media: Annotated[str, typer.Option(
+        "--format", help="Trial media: mp4 (H.264), png-sequence (8-bit frames) or "
+                         "png12-sequence (16-bit PNG of 12-bit values).")] = "mp4",
     force: Annotated[bool, typer.Option("--force", help="Overwrite an existing session.")] = False,
 ) -> None:
     """Render a synthetic session: calibration images, trial videos, truth and a config.
@@ -263,7 +267,7 @@ def simulate(
 
     with bar:
         simulate_session(studio, trials, output, settings=settings, force=force, progress=update,
-                         jobs=jobs)
+                         jobs=jobs, media=media)
     typer.echo(f"wrote {studio.name} session ({len(trials)} trial(s)) to {output}")
 
 
@@ -298,7 +302,8 @@ def _print_report(cals) -> None:
 def calibrate(
     inputs: Annotated[
         list[Path] | None,
-        typer.Argument(help="One image or short video per camera (camera = file stem)."),
+        typer.Argument(help="One image, short video or one-frame folder per camera (camera = "
+                            "file stem)."),
     ] = None,
     object_: Annotated[
         str, typer.Option("--object", help="Lego grid .toml, x,y,z .csv, or a shipped name.")
@@ -423,8 +428,8 @@ def _convention(name: str) -> str:
 def reconstruct(
     videos: Annotated[
         list[Path] | None,
-        typer.Argument(help="One video per camera (camera = stem); none: every trial of "
-                            "--config."),
+        typer.Argument(help="One video, frame folder or MRAW/CINE file per camera (camera = "
+                            "stem); none: every trial of --config."),
     ] = None,
     config: Annotated[Path, typer.Option(help="Pipeline or session config (TOML).")] = Path(
         "session.toml"),
@@ -505,10 +510,13 @@ def reconstruct(
         typer.secho(f"warning: {warning}", err=True, fg=typer.colors.YELLOW)
     write_trial(result, output, force=force)
     if recording:
+        from dataclasses import replace
+
         from gaptrack.tags.run import camera_name
         from gaptrack.viz import write_recording
 
-        write_recording(output / "recording.rrd", cameras=cameras, config=cfg,
+        write_recording(output / "recording.rrd", cameras=cameras,
+                        config=replace(cfg, frame_offsets=result.frame_offsets),
                         videos={camera_name(v): v for v in videos}, result=result,
                         trial_name=output.name, gap_length_m=gap_length_m)
     seen = int((result.body.n_cameras > 0).sum())

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import errno
 import os
+import shutil
 import tempfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -92,6 +93,38 @@ def write_atomic(path: str | Path, writer: Callable[[Path], None], *, force: boo
     with atomic_path(path, force=force) as tmp:
         writer(tmp)
     return Path(path)
+
+
+@contextmanager
+def atomic_folder(path: str | Path, *, force: bool = True) -> Iterator[Path]:
+    """Yield a temporary folder beside ``path``; put it in the place of ``path`` on success.
+
+    For outputs that are folders of files (an image sequence): an interrupted writer
+    leaves the old folder, or none, never a mix of old and new files. An existing folder
+    is replaced only with ``force``. OSErrors become :class:`~gaptrack.errors.OutputError`.
+    """
+    path = check_writable(path, force=force)
+    try:
+        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent))
+    except OSError as err:
+        raise _write_error(err, path, "cannot write") from err
+    try:
+        yield tmp
+        os.chmod(tmp, 0o777 & ~_UMASK)
+        if path.is_dir():
+            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old",
+                                        dir=path.parent))
+            os.replace(path, old / path.name)
+            os.replace(tmp, path)
+            shutil.rmtree(old)
+        else:
+            os.replace(tmp, path)
+    except OSError as err:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise _write_error(err, path, "cannot write") from err
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
 
 
 @contextmanager

@@ -21,10 +21,12 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from gaptrack.errors import InputError
+from gaptrack.errors import InputError, OutputError
+from gaptrack.io.atomic import atomic_folder
 from gaptrack.io.images import IMAGE_SUFFIXES, read_image, to_grey
 
 _NUMBERED = re.compile(r"^(?P<head>.*?)(?P<number>\d+)(?P<tail>\D*)$")
@@ -145,3 +147,41 @@ def frames(seq: Sequence, start: int = 0,
 
 def _describe(frame: NDArray) -> str:
     return f"{frame.shape[1]}x{frame.shape[0]} {8 * frame.dtype.itemsize}-bit"
+
+
+class SequenceWriter:
+    """Write grey frames (uint8, or uint16 holding e.g. 12-bit values) as a folder of
+    numbered lossless PNG files, ``<prefix><index:06d>.png``, atomically.
+
+    Use as a context manager: the folder appears under its final name only after a clean
+    close (an existing one is replaced only with ``force``). ``write(frame, index)``
+    numbers a frame with its index; skipping indices leaves gaps in the numbers, as a
+    camera that dropped frames does.
+    """
+
+    def __init__(self, folder: str | Path, prefix: str, *, force: bool = True):
+        self.folder, self.prefix, self.force = Path(folder), prefix, force
+        self._ctx = None
+        self._tmp: Path | None = None
+        self._next = 0
+
+    def __enter__(self) -> SequenceWriter:
+        self._ctx = atomic_folder(self.folder, force=self.force)
+        self._tmp = self._ctx.__enter__()
+        return self
+
+    def write(self, frame: NDArray, index: int | None = None) -> None:
+        """Write ``frame`` as frame ``index`` (default: the one after the last)."""
+        index = self._next if index is None else index
+        if index < self._next:
+            raise OutputError(f"frame index {index} does not follow the last one "
+                              f"({self._next - 1})", path=self.folder)
+        if frame.ndim != 2 or frame.dtype not in (np.uint8, np.uint16):
+            raise OutputError("frames must be grey uint8 or uint16", path=self.folder)
+        path = self._tmp / f"{self.prefix}{index:06d}.png"
+        if not cv2.imwrite(str(path), frame):
+            raise OutputError("OpenCV could not write the frame", path=path)
+        self._next = index + 1
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        return bool(self._ctx.__exit__(exc_type, exc, tb))

@@ -1,7 +1,9 @@
 """Reconstructing one trial: detections in every camera -> tag poses -> body poses.
 
 Frame synchronisation: frame ``f`` of camera ``c``'s video shows trial frame
-``f - offset[c]`` (``session.frame_offsets`` of the config). A trial frame that a camera
+``f - offset[c]`` (``session.frame_offsets`` of the config). Where the config gives no
+offsets and every camera's recording reports its trigger frame (MRAW, CINE), the offsets
+come from the triggers (:func:`align_to_triggers`). A trial frame that a camera
 did not record (before its first frame, after its last, or dropped) simply has no
 detections from it; poses are computed from the cameras that did see the tag, and a
 frame nobody saw stays a row of NaN (``n_cameras = 0``): nothing is interpolated.
@@ -21,7 +23,7 @@ they cannot tell, the frame gets no pose rather than a guess.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +35,7 @@ from gaptrack.config import PipelineConfig
 from gaptrack.errors import ConfigError, InputError
 from gaptrack.geometry.camera import Camera
 from gaptrack.geometry.rotations import matrix_to_euler
-from gaptrack.io.media import probe, probe_all
+from gaptrack.io.media import MediaInfo, probe, probe_all
 from gaptrack.io.tables import BODY, POSES
 from gaptrack.reconstruct.pose import TagPose, fit_poses, fit_poses_robust
 from gaptrack.tags.codebook import TAG_CORNERS
@@ -56,7 +58,8 @@ this fraction of the other's."""
 
 @dataclass(frozen=True)
 class TrialResult:
-    """Tables of one reconstructed trial, and what could not be computed."""
+    """Tables of one reconstructed trial, what could not be computed, and the frame
+    offsets used (the config's, or those of the cameras' trigger frames)."""
 
     detections: pd.DataFrame
     poses: pd.DataFrame
@@ -64,11 +67,53 @@ class TrialResult:
     warnings: list[str] = field(default_factory=list)
     kinematics: pd.DataFrame | None = None
     trial: pd.DataFrame | None = None
+    frame_offsets: dict[str, int] = field(default_factory=dict)
 
 
-def check_inputs(videos: Sequence[Path], cameras: Sequence[Camera],
-                 config: PipelineConfig) -> tuple[dict[str, Path], list[str]]:
-    """Match videos to calibrated cameras; fail on what cannot work, warn on the rest."""
+def align_to_triggers(config: PipelineConfig, infos: Mapping[str, MediaInfo]
+                      ) -> tuple[PipelineConfig, list[str]]:
+    """The config with frame offsets that align the cameras' trigger frames.
+
+    When every camera (``infos``: camera -> its media) reports a trigger frame ``t[c]``
+    and the config sets no ``session.frame_offsets``, camera ``c`` gets the offset
+    ``t[c] - max(t)``: the trigger falls on the same trial frame in every camera, and
+    trial frame 0 is the first frame of the camera that recorded most before it (no
+    frame is cut off). An explicit ``session.frame_offsets`` is kept, with a warning
+    where it disagrees with the triggers; cameras of which only some report a trigger
+    are left unaligned, with a warning.
+
+    Returns
+    -------
+    config : the config to use for the trial.
+    warnings : what could not be aligned.
+    """
+    triggers = {c: info.trigger_frame for c, info in infos.items()
+                if info.trigger_frame is not None}
+    if not triggers or len(infos) < 2:
+        return config, []
+    if len(triggers) < len(infos):
+        missing = sorted(set(infos) - set(triggers))
+        return config, [f"camera(s) {', '.join(missing)} record no trigger frame: the cameras "
+                        "are not aligned by their triggers (set session.frame_offsets)"]
+    last = max(triggers.values())
+    derived = {c: t - last for c, t in triggers.items()}
+    if not config.frame_offsets:
+        return replace(config, frame_offsets=derived), []
+    ref = next(iter(derived))  # offsets that differ by a constant align alike
+    if any(config.offset(c) - config.offset(ref) != d - derived[ref]
+           for c, d in derived.items()):
+        return config, ["session.frame_offsets overrides the cameras' trigger frames, which "
+                        "would give offsets " + ", ".join(f"{c} {d}" for c, d in derived.items())]
+    return config, []
+
+
+def check_inputs(videos: Sequence[Path], cameras: Sequence[Camera], config: PipelineConfig
+                 ) -> tuple[dict[str, Path], list[str], PipelineConfig]:
+    """Match videos to calibrated cameras; fail on what cannot work, warn on the rest.
+
+    Returns the videos by camera, the warnings and the config to use: with frame
+    offsets from the cameras' trigger frames where it sets none (:func:`align_to_triggers`).
+    """
     by_camera = {camera_name(v): Path(v) for v in videos}
     if len(by_camera) != len(videos):
         raise InputError("two videos have the same camera name (file stem)",
@@ -79,10 +124,10 @@ def check_inputs(videos: Sequence[Path], cameras: Sequence[Camera],
         raise InputError(f"no calibration for camera(s) {', '.join(unknown)} "
                          f"(calibrated: {', '.join(calibrated)})",
                          hint="name the videos after the calibrated cameras")
-    warnings = []
+    infos = dict(zip(by_camera, probe_all(by_camera.values()), strict=True))
+    config, warnings = align_to_triggers(config, infos)
     lengths = {}
-    for (name, path), info in zip(by_camera.items(), probe_all(by_camera.values()),
-                                  strict=True):
+    for (name, path), info in zip(by_camera.items(), infos.values(), strict=True):
         if info.dropped:
             warnings.append(f"camera {name}: {info.dropped_summary()}")
         cam = calibrated[name]
@@ -100,7 +145,7 @@ def check_inputs(videos: Sequence[Path], cameras: Sequence[Camera],
             f"{n} {k}" for n, k in lengths.items()) + "; missing frames stay NaN")
     if len(by_camera) < 2:
         warnings.append("one camera only: poses come from single-camera PnP (flagged)")
-    return by_camera, warnings
+    return by_camera, warnings, config
 
 
 def _pose_row(frame: int, fps: float, pose: TagPose | None, config: PipelineConfig,
@@ -459,14 +504,15 @@ def reconstruct_trial(videos: Sequence[str | Path], cameras: Sequence[Camera],
             config.track.gap_depth_m > 0):  # before the long work, not after it
         raise ConfigError("track.gap_depth_m is missing: a gap length needs the gap's depth "
                           "for the floor-contact test", path=config.path, key="track.gap_depth_m")
-    by_camera, warnings = check_inputs([Path(v) for v in videos], cameras, config)
+    by_camera, warnings, config = check_inputs([Path(v) for v in videos], cameras, config)
     detections = detect_trial(by_camera, config, jobs=jobs, progress=progress)
     poses, body, pose_warnings = estimate_poses(detections, by_camera, cameras, config)
     kin = trial = None
     if gap_length_m is not None:
         kin, trial = trial_kinematics(body, config, gap_length_m=gap_length_m,
                                       trial_name=trial_name, individual=individual)
-    return TrialResult(detections, poses, body, warnings + pose_warnings, kin, trial)
+    return TrialResult(detections, poses, body, warnings + pose_warnings, kin, trial,
+                       dict(config.frame_offsets))
 
 
 def _poses_frame(rows: list[dict]) -> pd.DataFrame:

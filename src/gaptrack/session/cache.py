@@ -27,6 +27,7 @@ import numpy as np
 from gaptrack import __version__
 from gaptrack.errors import InputError, OutputExistsError
 from gaptrack.io.atomic import write_atomic
+from gaptrack.io.media import media_files
 
 MANIFEST = "manifest.json"
 PENDING = ""
@@ -58,6 +59,24 @@ def file_digest(path: str | Path) -> str:
     except OSError as err:
         raise InputError(f"cannot read: {err.strerror or err}", path=path) from err
     return _DIGESTS[memo]
+
+
+def media_digest(path: str | Path) -> str:
+    """:func:`file_digest` of a camera's media: of the file, or of every file it consists
+    of (a folder's frames by name, an MRAW file and its header).
+
+    Raises
+    ------
+    InputError
+        If a file cannot be read.
+    """
+    files = media_files(path)
+    if files == [Path(path)]:
+        return file_digest(path)
+    digest = hashlib.blake2b(digest_size=16)
+    for file in files:
+        digest.update(f"{file.name}\0{file_digest(file)}\0".encode())
+    return digest.hexdigest()
 
 
 def _plain(value: Any) -> Any:

@@ -35,6 +35,7 @@ from gaptrack.session.cache import (
     Manifest,
     check_outputs,
     file_digest,
+    media_digest,
     stage_key,
 )
 from gaptrack.session.executor import Progress, plan_workers, run_tasks
@@ -95,7 +96,7 @@ def session_calibration(config: PipelineConfig, out: Path, *, force: bool) -> Pa
     base = config.path.parent
     images = {c: base / str(spec["images"]).format(camera=c) for c in config.cameras}
     obj = _object_file(base, str(spec["object"]))
-    key = stage_key("calibration", {c: file_digest(p) for c, p in images.items()},
+    key = stage_key("calibration", {c: media_digest(p) for c, p in images.items()},
                     file_digest(obj))
     manifest = Manifest.read(out)
     if not force and manifest.up_to_date("calibration", key):

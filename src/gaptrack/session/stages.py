@@ -3,7 +3,7 @@
 =========== =========================================== ====================================
 stage       key (besides the gaptrack version)          outputs
 =========== =========================================== ====================================
-detect      camera video digests, detector options      ``detections.parquet``
+detect      camera media digests, detector options      ``detections.parquet``
 poses       detect key, calibration digest, body,       ``poses.parquet``, ``body.parquet``
             track placement, frame offsets, fps
 kinematics  poses key, gap length, ``[classify]``,      ``kinematics.parquet``,
@@ -58,11 +58,21 @@ from gaptrack.reconstruct.run import (
     estimate_poses,
     trial_kinematics,
 )
-from gaptrack.session.cache import PENDING, Manifest, check_outputs, file_digest, stage_key
+from gaptrack.session.cache import (
+    PENDING,
+    Manifest,
+    check_outputs,
+    file_digest,
+    media_digest,
+    stage_key,
+)
 
 VIDEO_SUFFIXES = frozenset({".mp4", ".m4v", ".avi", ".mov", ".mkv", ".webm", ".wmv", ".mpg",
                             ".mpeg", ".mts", ".m2ts", ".flv"})
 """File endings taken as a trial folder's camera videos."""
+RECORDING_SUFFIXES = frozenset({".mraw", ".cine"})
+"""File endings taken as a trial folder's camera recordings (an MRAW file's ``.cihx`` or
+``.cih`` header lies beside it and is not a camera of its own)."""
 
 STAGE_OUTPUTS: dict[str, tuple[str, ...]] = {
     "detect": ("detections.parquet",),
@@ -142,40 +152,49 @@ def trial_outputs(trial: TrialEntry, *, recording: bool) -> list[str]:
 
 
 def find_videos(folder: Path, cameras: Sequence[str]) -> tuple[dict[str, Path], list[str]]:
-    """The video of every camera in a trial folder (``<camera>.<video suffix>``).
+    """The media of every camera in a trial folder: ``<camera>.<video suffix>``, a folder
+    ``<camera>/`` of numbered frames, ``<camera>.mraw`` (with its ``.cihx``) or
+    ``<camera>.cine``.
 
     Returns
     -------
-    videos : camera -> video file.
-    warnings : videos in the folder that belong to no configured camera.
+    videos : camera -> video file, frame folder or recording.
+    warnings : videos and recordings in the folder that belong to no configured camera
+        (other sub-folders, such as ``truth/``, are not looked at).
 
     Raises
     ------
     InputError
-        If the folder is missing, holds no videos, or a camera has none or several.
+        If the folder is missing, holds no camera media, or a camera has none or several.
     """
     if not folder.is_dir():
         raise InputError("no such trial folder", path=folder)
     try:
-        files = sorted(p for p in folder.iterdir() if p.is_file())
+        entries = sorted(p for p in folder.iterdir() if not p.name.startswith("."))
     except OSError as err:
         raise InputError(f"cannot list the trial folder: {err.strerror}", path=folder) from err
     found: dict[str, list[Path]] = {}
-    for path in files:
-        if not path.name.startswith(".") and path.suffix.lower() in VIDEO_SUFFIXES:
+    for path in entries:
+        if path.is_dir():
+            if path.name in cameras:
+                found.setdefault(path.name, []).append(path)
+        elif path.suffix.lower() in VIDEO_SUFFIXES | RECORDING_SUFFIXES:
             found.setdefault(path.stem, []).append(path)
     if not found:
         raise InputError(f"no videos in {folder}",
-                         hint="put one video per camera there, named after the camera")
+                         hint="put one video, frame folder or recording per camera there, "
+                         "named after the camera")
     several = {c: found[c] for c in cameras if len(found.get(c, [])) > 1}
     if several:
         raise InputError("several videos of camera(s) " + "; ".join(
             f"{c}: {', '.join(p.name for p in paths)}" for c, paths in several.items()),
-            path=folder, hint="keep one video per camera in the trial folder")
+            path=folder, hint="keep one video, frame folder or recording per camera in the "
+            "trial folder")
     missing = [c for c in cameras if c not in found]
     if missing:
         raise InputError(f"no video of camera(s) {', '.join(missing)} in {folder}",
-                         hint="name each video after its camera, e.g. dorsal1.mp4")
+                         hint="name each video after its camera, e.g. dorsal1.mp4, a frame "
+                         "folder dorsal1/, dorsal1.mraw or dorsal1.cine")
     extra = sorted(set(found) - set(cameras))
     warnings = [f"{folder}: video(s) of no configured camera ignored: "
                 + ", ".join(p.name for c in extra for p in found[c])] if extra else []
@@ -198,6 +217,7 @@ class _TrialRun:
 
     def __init__(self, task: TrialTask, tick: Tick | None):
         self.task = task
+        self.config = task.config  # with the trial's frame offsets once its inputs are known
         self.tick = tick
         self.manifest = Manifest.read(task.out)
         self.tables: dict[str, pd.DataFrame] = {}
@@ -239,18 +259,19 @@ class _TrialRun:
             self.frames_reported = done
 
     def execute(self) -> None:
-        task, config, trial = self.task, self.task.config, self.task.trial
+        task, config, trial = self.task, self.config, self.task.trial
         if trial.problem:
             raise ConfigError(trial.problem)
         check_outputs(task.out, trial_outputs(trial, recording=task.recording),
                       force=task.force)
         videos, warnings = find_videos(trial.folder, config.cameras)
         cameras = read_calibration(task.calibration)
-        by_camera, input_warnings = check_inputs(list(videos.values()), cameras, config)
+        by_camera, input_warnings, config = check_inputs(list(videos.values()), cameras, config)
+        self.config = config
         self.warnings += warnings + input_warnings
         task.out.mkdir(parents=True, exist_ok=True)
 
-        detect_key = stage_key("detect", {c: file_digest(v) for c, v in by_camera.items()},
+        detect_key = stage_key("detect", {c: media_digest(v) for c, v in by_camera.items()},
                                detection_options(config))
         key = stage_key("poses", POSE_RULES, detect_key, file_digest(task.calibration),
                         config.body,
@@ -281,8 +302,8 @@ class _TrialRun:
             self.import_when_detecting = "gaptrack.viz"
         # the poses of the frames every camera has done are fitted while detection goes on
         if fit_poses:
-            self.poses_so_far = PoseSolver(by_camera, cameras, self.task.config)
-        self.write("detections", detect_trial(by_camera, self.task.config, jobs=self.task.jobs,
+            self.poses_so_far = PoseSolver(by_camera, cameras, self.config)
+        self.write("detections", detect_trial(by_camera, self.config, jobs=self.task.jobs,
                                               progress=self.progress,
                                               poses=self.poses_so_far))
         return []
@@ -293,19 +314,19 @@ class _TrialRun:
             poses, body, warnings = solver.finish()
         else:
             poses, body, warnings = estimate_poses(self.table("detections"), by_camera,
-                                                   cameras, self.task.config)
+                                                   cameras, self.config)
         self.write("poses", poses)
         self.write("body", body)
         return warnings
 
     def _kinematics(self) -> list[str]:
         trial = self.task.trial
-        kin, table = trial_kinematics(self.table("body"), self.task.config,
+        kin, table = trial_kinematics(self.table("body"), self.config,
                                       gap_length_m=trial.gap_length_m, trial_name=trial.name,
                                       individual=trial.individual)
         self.write("kinematics", kin)
         self.write("trial", table)
-        warning = gap_length_warning(trial.gap_length_m, self.task.config.body.template.length_m)
+        warning = gap_length_warning(trial.gap_length_m, self.config.body.template.length_m)
         return [warning] if warning else []
 
     def _recording(self, by_camera: Mapping[str, Path], cameras: Sequence[Camera]) -> list[str]:
@@ -317,7 +338,7 @@ class _TrialRun:
                              kinematics=self.table("kinematics") if gap else None,
                              trial=self.table("trial") if gap else None)
         write_recording(self.task.out / "recording.rrd", cameras=cameras,
-                        config=self.task.config, videos=by_camera, result=result,
+                        config=self.config, videos=by_camera, result=result,
                         trial_name=trial.name, gap_length_m=trial.gap_length_m if gap else None)
         return []
 

@@ -8,10 +8,15 @@
     OUT/truth/cameras.parquet            true cameras (track frame)
     OUT/truth/calibration_corners.parquet  true grid-tag corners per camera
     OUT/truth/render.toml                render settings and hazards used
-    OUT/trials/<trial>/<camera>.mp4      one video per camera
+    OUT/trials/<trial>/<camera>.mp4      one video per camera (media "mp4"), or
+    OUT/trials/<trial>/<camera>/<camera>_000000.png ...  numbered frames per camera
+                                         ("png-sequence": 8 bit; "png12-sequence":
+                                         16-bit PNG of 12-bit values)
     OUT/trials/<trial>/truth/{trial,body,tags,corners}.parquet
 
-Every file is written atomically; existing sessions are only replaced with ``force``.
+Every file (and frame folder) is written atomically; existing sessions are only replaced
+with ``force``. The media format changes nothing else: the same settings and seed give
+the same scene, noise and truth in every format.
 """
 
 from __future__ import annotations
@@ -27,12 +32,13 @@ import pandas as pd
 from numpy.typing import NDArray
 
 from gaptrack.calibration.objects import OBJECT_DIR, CalibrationObject, load_object
-from gaptrack.errors import OutputExistsError
+from gaptrack.errors import ConfigError, OutputExistsError
 from gaptrack.geometry.camera import Camera
 from gaptrack.geometry.rotations import matrix_to_euler
 from gaptrack.io.atomic import write_atomic
 from gaptrack.io.cameras import write_cameras
 from gaptrack.io.media import VideoWriter
+from gaptrack.io.sequence import SequenceWriter
 from gaptrack.io.tables import TRUTH_BODY, TRUTH_CORNERS, TRUTH_TAGS, TRUTH_TRIAL, write_table
 from gaptrack.synth.hazards import Hazards
 from gaptrack.synth.presets import StudioPreset
@@ -49,6 +55,18 @@ from gaptrack.tags.codebook import TAG_CORNERS
 
 Progress = Callable[[str, int, int], None]
 """Callback ``progress(task, done, total)`` for long renders."""
+
+MEDIA = {"mp4": 8, "png-sequence": 8, "png12-sequence": 12}
+"""Trial media formats the studio writes, with their bit depth: H.264 video (at
+``hazards.crf``) or a folder of lossless numbered PNG frames per camera."""
+
+
+def check_media(media: str) -> int:
+    """The bit depth of a studio media format; ConfigError for an unknown one."""
+    if media not in MEDIA:
+        raise ConfigError(f"unknown studio media format {media!r} (formats: "
+                          f"{', '.join(MEDIA)})")
+    return MEDIA[media]
 
 
 @dataclass(frozen=True)
@@ -191,10 +209,13 @@ class TrialRender:
         phase = 2 * np.pi * self.preset.stride_hz * t + self.spec.phase
         return body_quads(self.preset, R, com, hazards=self.hazards, stride_phase=phase)
 
-    def frames(self) -> Iterator[tuple[list[NDArray[np.uint8]], list[dict]]]:
-        """Per frame: one uint8 image per camera and the frame's ``truth_corners`` rows.
+    def frames(self, bit_depth: int = 8
+               ) -> Iterator[tuple[list[NDArray[np.unsignedinteger]], list[dict]]]:
+        """Per frame: one image per camera and the frame's ``truth_corners`` rows.
 
-        Iterate once: the sensor noise continues from one pass to the next.
+        Images are uint8, or uint16 for ``bit_depth`` above 8 (the same scene and noise,
+        quantised to ``bit_depth`` bits). Iterate once: the sensor noise continues from
+        one pass to the next.
         """
         s, body = self.settings, self.preset.body
         cameras = [r.camera for r in self._renderers]
@@ -207,7 +228,7 @@ class TrialRender:
             for renderer in self._renderers:
                 images.append(finish(renderer.render(dynamic), rng=self._rng,
                                      noise_sigma=s.noise_sigma, vignetting=s.vignetting,
-                                     gain=s.effective_gain,
+                                     gain=s.effective_gain, bit_depth=bit_depth,
                                      blur_sigma=self.hazards.blur_sigma_px))
                 uv = project_tag(renderer.camera, self.R[k], self.tag_centres[k],
                                  body.tag_size_m)
@@ -219,16 +240,23 @@ class TrialRender:
 
 def render_trial(preset: StudioPreset, spec: TrialSpec, out: Path, name: str,
                  cameras: Sequence[Camera], settings: RenderSettings,
-                 progress: Progress | None = None, force: bool = False) -> Motion:
-    """Render one trial's videos (one per camera, H.264 at ``hazards.crf``) and its truth."""
+                 progress: Progress | None = None, force: bool = False,
+                 media: str = "mp4") -> Motion:
+    """Render one trial's media (one video or frame folder per camera, :data:`MEDIA`) and
+    its truth."""
+    bit_depth = check_media(media)
     trial = TrialRender(preset, spec, cameras, settings)
     corner_rows = []
     with ExitStack() as stack:
-        writers = [stack.enter_context(VideoWriter(out / f"{c.name}.mp4", preset.fps,
-                                                   (c.width, c.height), crf=trial.hazards.crf,
-                                                   force=force))
-                   for c in cameras]
-        for k, (images, rows) in enumerate(trial.frames()):
+        if media == "mp4":
+            writers = [VideoWriter(out / f"{c.name}.mp4", preset.fps, (c.width, c.height),
+                                   crf=trial.hazards.crf, force=force) for c in cameras]
+        else:
+            writers = [SequenceWriter(out / c.name, f"{c.name}_", force=force)
+                       for c in cameras]
+        for writer in writers:
+            stack.enter_context(writer)
+        for k, (images, rows) in enumerate(trial.frames(bit_depth)):
             for writer, image in zip(writers, images, strict=True):
                 writer.write(image)
             corner_rows.extend(rows)
@@ -321,12 +349,15 @@ def _imwrite(cv2, path: Path, image: NDArray) -> None:
 
 def simulate_session(preset: StudioPreset, trials: Sequence[tuple[str, TrialSpec]], out: Path,
                      *, settings: RenderSettings | None = None, force: bool = False,
-                     progress: Progress | None = None, jobs: int = 1) -> Path:
+                     progress: Progress | None = None, jobs: int = 1,
+                     media: str = "mp4") -> Path:
     """Write a complete studio session (see the module docstring); returns ``out``.
 
     With ``jobs > 1`` trials render in that many worker processes (progress is then
     reported per finished trial). The hazards are the settings', else the preset's.
+    ``media`` is the trials' format (:data:`MEDIA`).
     """
+    check_media(media)
     settings = (settings or RenderSettings()).resolved(preset)
     out = Path(out)
     config = out / "session.toml"
@@ -349,14 +380,14 @@ def simulate_session(preset: StudioPreset, trials: Sequence[tuple[str, TrialSpec
     if jobs <= 1:
         for name, spec in trials:
             render_trial(preset, spec, out / "trials" / name, name, cameras, settings,
-                         progress, force=True)
+                         progress, force=True, media=media)
     else:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
         with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn")) as pool:
             futures = {pool.submit(render_trial, preset, spec, out / "trials" / name, name,
-                                   cameras, settings, None, True): (name, spec)
+                                   cameras, settings, None, True, media): (name, spec)
                        for name, spec in trials}
             for done, fut in enumerate(as_completed(futures), 1):
                 fut.result()
@@ -417,5 +448,5 @@ def _session_toml(preset: StudioPreset, trials, cameras, placement: Placement) -
     return "\n".join(lines)
 
 
-__all__ = ["RenderSettings", "TrialRender", "render_calibration", "render_toml",
+__all__ = ["MEDIA", "RenderSettings", "TrialRender", "render_calibration", "render_toml",
            "render_trial", "simulate_session"]

@@ -52,8 +52,10 @@ def read_id_file(path: str | Path) -> tuple[int, ...]:
 
 
 def camera_name(path: str | Path) -> str:
-    """Camera of a media file: its file name without the extension (``dorsal1.mp4``)."""
-    return Path(path).stem
+    """Camera of a media file: its file name without the extension (``dorsal1.mp4``,
+    ``dorsal1.mraw``), or a frame folder's name (``dorsal1/``)."""
+    path = Path(path)
+    return path.name if path.is_dir() else path.stem
 
 
 def _joined(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
@@ -93,7 +95,8 @@ def detect_files(paths: Sequence[str | Path], options: DetectOptions | None = No
     Parameters
     ----------
     paths : sequence of path
-        Images (one frame each) or videos; the camera name is the file's stem.
+        Images (one frame each), videos, frame folders or recordings (MRAW, CINE); the
+        camera name is the file's stem or the folder's name.
     options : DetectOptions
     jobs : int, optional
         Cores to use (default: all): one worker process per file or video segment up to

@@ -39,7 +39,7 @@ from gaptrack.errors import InputError
 from gaptrack.geometry.camera import Camera
 from gaptrack.geometry.rotations import euler_to_matrix
 from gaptrack.io.atomic import atomic_path
-from gaptrack.io.media import probe
+from gaptrack.io.media import FRAME_STORES, MediaInfo, VideoWriter, iter_frames, probe
 from gaptrack.kinematics.series import continuous_attitude
 
 APPLICATION_ID = "gaptrack"
@@ -163,6 +163,8 @@ def _video_bytes(path: Path, fps: float, workdir: Path) -> bytes:
     info = probe(path)  # known from the trial's input checks
     if info.codec == "h264" and "mp4" in info.container:
         return path.read_bytes()
+    if info.container in FRAME_STORES:
+        return _encoded_frames(path, info, fps, workdir / f"{path.stem}.mp4")
     try:
         with av.open(str(path)) as container:
             stream = container.streams.video[0]
@@ -180,6 +182,27 @@ def _video_bytes(path: Path, fps: float, workdir: Path) -> bytes:
                 out.mux(encoder.encode())
     except (av.FFmpegError, IndexError) as err:
         raise InputError(f"cannot read the video for the recording ({err})", path=path) from err
+    return out_path.read_bytes()
+
+
+def _encoded_frames(path: Path, info: MediaInfo, fps: float, out_path: Path) -> bytes:
+    """An H.264 video of a frame folder or recording: frame k at k / fps, a dropped
+    frame black, 10- to 16-bit values shown on 8 bits (scaled from the first frame's
+    bit depth, as the detector scales them)."""
+    black = np.zeros((info.height, info.width), np.uint8)
+    shift = None
+    with VideoWriter(out_path, fps, (info.width, info.height), crf=18) as writer:
+        written = 0
+        for index, frame in iter_frames(path):
+            if frame.dtype != np.uint8:
+                if shift is None:
+                    peak = int(frame.max())
+                    shift = next(b for b in (8, 10, 12, 14, 16) if peak < (1 << b)) - 8
+                frame = np.minimum(frame >> shift, 255).astype(np.uint8)
+            for gap in range(written, index):
+                writer.write(black, gap)
+            writer.write(frame, index)
+            written = index + 1
     return out_path.read_bytes()
 
 
