@@ -248,14 +248,19 @@ def test_a_sequence_folder_must_hold_one_numbered_series(tmp_path):
 
 
 def test_detections_are_the_same_from_a_sequence_an_mraw_and_a_cine(trial_frames, tmp_path):  # noqa: F811
-    """The same 8-bit frames in three lossless formats: the same detections, frame for
-    frame; the sequence in segments (every frame is a keyframe) as one pass would."""
+    """The same 8-bit frames in three lossless formats, and as 16-bit values (v * 257):
+    the same detections, frame for frame, tracked alike (16-bit frames go to 8 bits
+    whole before tracking); the sequence in segments (every frame is a keyframe) as one
+    pass would."""
     frames = trial_frames[:12]
+    (tmp_path / "sixteen").mkdir()
     folder = _write_sequence(tmp_path / "seq" / "dorsal", frames, range(100, 112),
                              "img{:04d}.png")
     recordings = [write_mraw(tmp_path / "dorsal.mraw", frames, bits=8, fps=500),
                   write_cine(tmp_path / "dorsal.cine", frames, layout="8", fps=500,
-                             first_image=0, real_bpp=8)]
+                             first_image=0, real_bpp=8),
+                  write_mraw(tmp_path / "sixteen" / "dorsal.mraw",
+                             [f.astype(np.uint16) * 257 for f in frames], bits=16, fps=500)]
     options = DetectOptions(segment_frames=5)
     reference = detect_files([folder], options, jobs=1)
     assert len(reference) == len(frames) and reference.camera.unique().tolist() == ["dorsal"]

@@ -17,7 +17,7 @@ import numpy as np
 from gaptrack.errors import ConfigError
 from gaptrack.io.media import is_image, iter_frames
 from gaptrack.tags.codebook import Codebook
-from gaptrack.tags.detect import detect
+from gaptrack.tags.detect import detect, to_grey
 from gaptrack.tags.track import track
 
 __all__ = ["DetectOptions", "detect_segment"]
@@ -65,7 +65,10 @@ def detect_segment(path: str, options: DetectOptions, segment: tuple[int, int | 
               "min_side_px": options.min_side_px}
     if options.tracking and not is_image(path):
         indices: deque[int] = deque()  # of the frames handed to track, not yet returned
-        frames_in = (indices.append(i) or f for i, f in iter_frames(path, *segment))
+        # 10- to 16-bit frames go to 8 bits whole, as detect would convert them, so
+        # that the tracker can search crops of them
+        frames_in = (indices.append(i) or (to_grey(f) if f.dtype == np.uint16 else f)
+                     for i, f in iter_frames(path, *segment))
         per_frame = ((indices.popleft(), found) for found in track(frames_in, **kwargs))
     else:
         per_frame = ((index, detect(frame, **kwargs))
