@@ -11,6 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from gaptrack.calibration.calibrate import calibration_image
 from gaptrack.errors import InputError
 from gaptrack.io.media import iter_frames, keyframe_segments, media_files, probe
 from gaptrack.io.packed import unpack
@@ -270,3 +271,23 @@ def test_detections_are_the_same_from_a_sequence_an_mraw_and_a_cine(trial_frames
         assert got.drop(columns="source").equals(reference.drop(columns="source"))
     whole = detect_files([folder], DetectOptions(segment_frames=1000), jobs=2)
     assert whole[["frame", "tag_id"]].equals(reference[["frame", "tag_id"]])
+
+
+# ---------------------------------------------------------------------------- calibration
+
+
+def test_a_one_frame_folder_or_a_recording_is_a_calibration_image(tmp_path):
+    frame = _frames(1, 8)[0]
+    folder = _write_sequence(tmp_path / "dorsal1", [frame], [1])
+    np.testing.assert_array_equal(calibration_image(folder), frame)
+    mraw = write_mraw(tmp_path / "dorsal2.mraw", [frame] * 3, bits=8, fps=500)
+    np.testing.assert_array_equal(calibration_image(mraw), frame)  # the frames' median
+
+
+@pytest.mark.xfail(strict=True, reason="calibration_image (gaptrack/calibration/calibrate.py, "
+                   "outside this branch) casts a recording's median to uint8, so 10- to "
+                   "16-bit calibration frames wrap around")
+def test_a_twelve_bit_one_frame_folder_is_a_calibration_image(tmp_path):
+    frame = _frames(1, 12)[0]
+    folder = _write_sequence(tmp_path / "dorsal1", [frame], [1])
+    np.testing.assert_array_equal(calibration_image(folder), frame)

@@ -23,23 +23,27 @@ def packed_size(n_pixels: int, bits: int) -> int:
     return n_pixels * bits // 8
 
 
+# bits -> bytes per group, and per pixel of a group: (byte offset, right shift) of the
+# big-endian 16-bit word holding it (its low ``bits`` bits are the pixel after the shift)
+_LAYOUT = {12: (3, ((0, 4), (1, 0))), 10: (5, ((0, 6), (1, 4), (2, 2), (3, 0)))}
+
+
 def unpack(data: NDArray[np.uint8], bits: int) -> NDArray[np.uint16]:
     """Pixels (flat uint16) of packed bytes: 12 bit (3 bytes -> 2 px) or 10 bit (5 -> 4).
 
-    ``data`` must hold whole groups (a multiple of 3 or 5 bytes).
+    ``data`` must hold whole groups (a multiple of 3 or 5 bytes). Each pixel lies within
+    two adjacent bytes, read as one big-endian word through a strided view of the bytes
+    (no copy), shifted and masked.
     """
-    if bits == 12:
-        b = data.reshape(-1, 3).astype(np.uint16)
-        out = np.empty((len(b), 2), np.uint16)
-        out[:, 0] = (b[:, 0] << 4) | (b[:, 1] >> 4)
-        out[:, 1] = ((b[:, 1] & 0x0F) << 8) | b[:, 2]
-        return out.reshape(-1)
-    if bits == 10:
-        b = data.reshape(-1, 5).astype(np.uint16)
-        out = np.empty((len(b), 4), np.uint16)
-        out[:, 0] = (b[:, 0] << 2) | (b[:, 1] >> 6)
-        out[:, 1] = ((b[:, 1] & 0x3F) << 4) | (b[:, 2] >> 4)
-        out[:, 2] = ((b[:, 2] & 0x0F) << 6) | (b[:, 3] >> 2)
-        out[:, 3] = ((b[:, 3] & 0x03) << 8) | b[:, 4]
-        return out.reshape(-1)
-    raise ValueError(f"no packed layout of {bits} bits")
+    if bits not in _LAYOUT:
+        raise ValueError(f"no packed layout of {bits} bits")
+    group, pixels = _LAYOUT[bits]
+    data = np.ascontiguousarray(data, dtype=np.uint8)
+    n = len(data) // group
+    out = np.empty((n, len(pixels)), np.uint16)
+    for k, (offset, shift) in enumerate(pixels):
+        word = np.ndarray((n,), ">u2", buffer=data, offset=offset, strides=(group,))
+        column = out[:, k]
+        np.right_shift(word, shift, out=column)
+        column &= (1 << bits) - 1
+    return out.reshape(-1)
