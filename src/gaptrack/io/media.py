@@ -190,7 +190,7 @@ def probe_all(paths: Iterable[str | Path]) -> list[MediaInfo]:
 
 
 @_per_file_version
-def _header(path: Path) -> sequence.Sequence | mraw.MrawHeader | cine.CineHeader | None:
+def _header(path: Path) -> sequence.ImageSequence | mraw.MrawHeader | cine.CineHeader | None:
     """The scanned frame folder or recording header of ``path``; None for an image or a
     video (FFmpeg's)."""
     if path.is_dir():
@@ -207,7 +207,7 @@ def media_files(path: str | Path) -> list[Path]:
     MRAW file and its header (for content digests)."""
     path = Path(path)
     header = _header(path)
-    if isinstance(header, sequence.Sequence):
+    if isinstance(header, sequence.ImageSequence):
         return list(header.files)
     if isinstance(header, mraw.MrawHeader):
         return [header.path, header.header]
@@ -217,7 +217,7 @@ def media_files(path: str | Path) -> list[Path]:
 @_per_file_version
 def _probe(path: Path) -> MediaInfo:
     header = _header(path)
-    if isinstance(header, sequence.Sequence):
+    if isinstance(header, sequence.ImageSequence):
         first = sequence.first_frame(header)
         return MediaInfo(path, header.n_frames, float("nan"), first.shape[1], first.shape[0],
                          True, tuple(header.dropped.tolist()), tuple(header.indices.tolist()),
@@ -355,7 +355,7 @@ def iter_frames(path: str | Path, start: int = 0,
     """
     path = Path(path)
     header = _header(path)
-    if isinstance(header, sequence.Sequence):
+    if isinstance(header, sequence.ImageSequence):
         yield from sequence.frames(header, start, stop)
         return
     if isinstance(header, mraw.MrawHeader):

@@ -33,7 +33,7 @@ _NUMBERED = re.compile(r"^(?P<head>.*?)(?P<number>\d+)(?P<tail>\D*)$")
 
 
 @dataclass(frozen=True)
-class Sequence:
+class ImageSequence:
     """The frames of one numbered series in a folder.
 
     Attributes
@@ -59,12 +59,7 @@ class Sequence:
         return np.setdiff1d(np.arange(self.n_frames), self.indices)
 
 
-def is_sequence(path: str | Path) -> bool:
-    """The path is a folder (taken as a numbered image sequence)."""
-    return Path(path).is_dir()
-
-
-def scan(folder: str | Path) -> Sequence:
+def scan(folder: str | Path) -> ImageSequence:
     """The numbered series of image files in ``folder``.
 
     Raises
@@ -107,7 +102,7 @@ def scan(folder: str | Path) -> Sequence:
         raise InputError(f"frames {frames[k][1]!r} and {frames[k + 1][1]!r} have the same "
                          f"number {numbers[k]}", path=folder,
                          hint="remove one of them")
-    return Sequence(folder, tuple(folder / name for _, name in frames), numbers - numbers[0],
+    return ImageSequence(folder, tuple(folder / name for _, name in frames), numbers - numbers[0],
                     _pattern(key))
 
 
@@ -116,12 +111,12 @@ def _pattern(key: tuple[str, str, str]) -> str:
     return f"{head}#{tail}{suffix}"
 
 
-def first_frame(seq: Sequence) -> NDArray:
+def first_frame(seq: ImageSequence) -> NDArray:
     """The first frame, grey, as stored."""
     return to_grey(read_image(seq.files[0]), seq.files[0])
 
 
-def frames(seq: Sequence, start: int = 0,
+def frames(seq: ImageSequence, start: int = 0,
            stop: int | None = None) -> Iterator[tuple[int, NDArray]]:
     """``(index, grey frame)`` of the files with ``start <= index < stop``, in order.
 
