@@ -50,13 +50,11 @@ from gaptrack.io.images import IMAGE_SUFFIXES, is_image, read_image, to_grey
 
 T = TypeVar("T")
 
-RECORDING_SUFFIXES = mraw.SUFFIXES | cine.SUFFIXES
-"""File endings of high-speed camera recordings read here rather than by FFmpeg."""
 FRAME_STORES = frozenset({"sequence", "mraw", "cine"})
 """:attr:`MediaInfo.container` of media read here frame by frame, not by FFmpeg."""
 
-__all__ = ["FRAME_STORES", "IMAGE_SUFFIXES", "RECORDING_SUFFIXES", "MediaInfo", "VideoWriter",
-           "is_image", "iter_frames", "keyframe_segments", "media_files", "probe", "probe_all",
+__all__ = ["FRAME_STORES", "IMAGE_SUFFIXES", "MediaInfo", "VideoWriter", "is_image",
+           "iter_frames", "keyframe_segments", "media_files", "probe", "probe_all",
            "read_image", "set_decode_threads", "to_grey"]
 
 
