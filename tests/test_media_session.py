@@ -9,6 +9,7 @@ import shutil
 from dataclasses import replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pandas as pd
 import pytest
@@ -18,6 +19,7 @@ from gaptrack.errors import InputError
 from gaptrack.io.media import MediaInfo, iter_frames, probe
 from gaptrack.reconstruct.run import align_to_triggers, reconstruct_trial
 from gaptrack.session import find_videos, reconstruct_session
+from gaptrack.session.cache import media_digest
 from gaptrack.synth.hazards import Hazards
 from gaptrack.synth.presets import ANIMAL
 from gaptrack.synth.studio import RenderSettings, render_trial, simulate_session
@@ -156,3 +158,21 @@ def test_a_trial_folder_may_hold_frame_folders_mraw_and_cine(tmp_path):
     with pytest.raises(InputError, match=r"several videos of camera\(s\) dorsal1: dorsal1, "
                                          r"dorsal1\.mp4"):
         find_videos(trial, ["dorsal1", "dorsal2", "lateral"])
+
+
+def test_a_cameras_media_digest_covers_every_file_of_it(tmp_path):
+    frames = [np.full((4, 4), k, np.uint8) for k in range(3)]
+    folder = tmp_path / "dorsal1"
+    folder.mkdir()
+    for k, frame in enumerate(frames):
+        cv2.imwrite(str(folder / f"f{k}.png"), frame)
+    before = media_digest(folder)
+    cv2.imwrite(str(folder / "f1.png"), frames[0])
+    changed = media_digest(folder)
+    (folder / "f1.png").rename(folder / "f5.png")  # a frame moved to another number
+    assert len({before, changed, media_digest(folder)}) == 3
+    mraw = write_mraw(tmp_path / "dorsal2.mraw", frames, bits=8, fps=500)
+    before = media_digest(mraw)
+    mraw.with_suffix(".cihx").write_bytes(mraw.with_suffix(".cihx").read_bytes().replace(
+        b"<recordRate>500", b"<recordRate>1000"))
+    assert media_digest(mraw) != before
