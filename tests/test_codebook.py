@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from gaptrack.errors import ConfigError
@@ -84,6 +84,7 @@ def test_read_codes_are_the_printed_codes_as_read(reads):
         Codebook([ids[0]]).read_codes([ids[0], ids[0] + 1], [0, 0])
 
 
+@settings(deadline=None)  # the first example builds the 7515-ID codebook (0.8 s)
 @given(st.sampled_from(list(code_list("rotation-safe")[::37])), st.integers(0, 3),
        st.integers(0, 24))
 def test_decode_any_rotation_with_one_bit_error(tag_id, k, flip):
