@@ -12,9 +12,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from gaptrack.calibration.calibrate import calibration_image
-from gaptrack.errors import InputError
+from gaptrack.errors import InputError, OutputExistsError
 from gaptrack.io.media import iter_frames, keyframe_segments, media_files, probe
 from gaptrack.io.packed import unpack
+from gaptrack.io.sequence import SequenceWriter
 from gaptrack.tags.run import DetectOptions, camera_name, detect_files
 from tests.formats import pack_bits, write_cine, write_mraw
 from tests.test_track import trial_frames  # noqa: F401  (fixture)
@@ -291,3 +292,46 @@ def test_a_twelve_bit_one_frame_folder_is_a_calibration_image(tmp_path):
     frame = _frames(1, 12)[0]
     folder = _write_sequence(tmp_path / "dorsal1", [frame], [1])
     np.testing.assert_array_equal(calibration_image(folder), frame)
+
+
+# ---------------------------------------------------------------------------- writing
+
+
+def test_a_sequence_writer_replaces_a_folder_whole_and_only_with_force(tmp_path):
+    frames = _frames(3, 12)
+    with SequenceWriter(tmp_path / "cam", "cam_") as writer:
+        writer.write(frames[0])
+        writer.write(frames[1], 2)  # frame 1 dropped
+        writer.write(frames[2])
+    info = probe(tmp_path / "cam")
+    assert (info.n_frames, info.dropped) == (4, (1,))
+    _assert_exact(_read(tmp_path / "cam"), frames, [0, 2, 3])
+    with pytest.raises(OutputExistsError):
+        SequenceWriter(tmp_path / "cam", "cam_", force=False).__enter__()
+    with pytest.raises(RuntimeError), SequenceWriter(tmp_path / "cam", "cam_") as writer:
+        writer.write(frames[0])
+        raise RuntimeError("interrupted")
+    assert probe(tmp_path / "cam").n_frames == 4  # the old folder is kept whole
+    with SequenceWriter(tmp_path / "cam", "cam_") as writer:
+        writer.write(frames[1])
+    _assert_exact(_read(tmp_path / "cam"), frames[1:2])  # no frame of the old folder left
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cam"]
+
+
+def test_the_cli_reads_recordings_and_reports_their_errors_in_one_line(tmp_path):
+    from typer.testing import CliRunner
+
+    from gaptrack.cli import app
+
+    runner = CliRunner()
+    path = write_cine(tmp_path / "dorsal1.cine", _frames(2, 12), layout="p12", fps=500,
+                      first_image=0, real_bpp=12)
+    result = runner.invoke(app, ["detect", str(path), "--json"])
+    assert result.exit_code == 0 and result.output.strip() == "[]"
+    mixed = _write_sequence(tmp_path / "mixed", _frames(2, 8), [1, 2])
+    _write_sequence(mixed, _frames(1, 8), [1], "b{:d}.png")
+    result = runner.invoke(app, ["detect", str(mixed), "--json"])
+    assert result.exit_code == 1 and "mixes 2 numbered series" in result.output
+    assert "Traceback" not in result.output
+    result = runner.invoke(app, ["simulate", "--format", "webm", "-o", str(tmp_path / "s")])
+    assert result.exit_code == 1 and "unknown studio media format 'webm'" in result.output
