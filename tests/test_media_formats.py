@@ -335,3 +335,11 @@ def test_the_cli_reads_recordings_and_reports_their_errors_in_one_line(tmp_path)
     assert "Traceback" not in result.output
     result = runner.invoke(app, ["simulate", "--format", "webm", "-o", str(tmp_path / "s")])
     assert result.exit_code == 1 and "unknown studio media format 'webm'" in result.output
+
+
+def test_an_mraw_probe_follows_a_change_of_its_header(tmp_path):
+    path = write_mraw(tmp_path / "cam.mraw", _frames(2, 8), bits=8, fps=500)
+    assert probe(path).fps == 500.0
+    header = path.with_suffix(".cihx")
+    header.write_bytes(header.read_bytes().replace(b"<recordRate>500", b"<recordRate>2000"))
+    assert probe(path).fps == 2000.0

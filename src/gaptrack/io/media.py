@@ -122,19 +122,29 @@ class _Clock:
 
 
 def _per_file_version(fn: Callable[[Path], T]) -> Callable[[Path], T]:
-    """Remember ``fn(path)`` per file version (path, size, modification time).
+    """Remember ``fn(path)`` per file version (path, size, modification time; of an MRAW
+    recording, of its frame file and header both).
 
     A trial's stages and every segment of a video ask about the same files again and again.
     """
-    remembered = lru_cache(maxsize=256)(lambda path, size, mtime_ns: fn(path))
+    remembered = lru_cache(maxsize=256)(lambda path, version: fn(path))
 
     @wraps(fn)
     def call(path: Path) -> T:
-        try:
-            stat = path.stat()
-        except OSError:
-            return fn(path)  # missing: not remembered, fn says so
-        return remembered(path, stat.st_size, stat.st_mtime_ns)
+        parts = [path]
+        if mraw.is_mraw(path):
+            parts += [path.with_suffix(s) for s in sorted(mraw.SUFFIXES)
+                      if s != path.suffix.lower()]
+        version = []
+        for part in parts:
+            try:
+                stat = part.stat()
+            except OSError:
+                if part is path:
+                    return fn(path)  # missing: not remembered, fn says so
+                stat = None
+            version.append(None if stat is None else (stat.st_size, stat.st_mtime_ns))
+        return remembered(path, tuple(version))
 
     return call
 
