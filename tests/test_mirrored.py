@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from typer.testing import CliRunner
 
 from gaptrack.calibration.calibrate import (
+    calibrate_camera,
     calibrate_points,
     export_dlt,
     import_dlt,
@@ -385,3 +386,23 @@ def test_reconstruct_with_a_mirrored_calibration_gives_the_same_track_frame_pose
     assert (body["right"].n_cameras == 2).all()
     cols = ["com_x_m", "com_y_m", "com_z_m", "yaw_deg", "pitch_deg", "roll_deg"]
     np.testing.assert_allclose(body["left"][cols], body["right"][cols], atol=1e-9)
+
+
+def test_a_calibration_table_from_before_mirrored_frames_reads_as_right_handed(tmp_path):
+    """Tables written before the ``mirrored`` column came from a gaptrack that refused
+    mirrored frames: they are read as right-handed, not refused."""
+    import pyarrow.parquet as pq
+
+    from gaptrack.io.tables import CALIBRATION, read_table
+    from gaptrack.synth.presets import ANIMAL
+
+    cams = ANIMAL.cameras()
+    xyz = np.random.default_rng(0).uniform([-0.05, -0.05, -0.03], [0.05, 0.05, 0.07], (60, 3))
+    cals = [calibrate_camera(c.name, xyz, c.project(xyz), width=c.width, height=c.height,
+                             estimate_distortion=False) for c in cams]
+    new, old = tmp_path / "new.parquet", tmp_path / "old.parquet"
+    write_calibration(cals, new)
+    pq.write_table(pq.read_table(new).drop(["mirrored"]), old)
+    assert read_table(old, CALIBRATION).mirrored.tolist() == [False] * len(cams)
+    for a, b in zip(read_calibration(new), read_calibration(old), strict=True):
+        np.testing.assert_allclose(b.project(xyz), a.project(xyz), atol=1e-9)

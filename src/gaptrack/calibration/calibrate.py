@@ -264,14 +264,15 @@ def calibrate_points(xyz: NDArray, uv: NDArray, *, names: Sequence[str] | None =
     return out
 
 
-def calibration_image(path: str | Path) -> NDArray[np.uint8]:
-    """A grey calibration image: the image itself, or the median of a video's first frames."""
+def calibration_image(path: str | Path) -> NDArray[np.uint8] | NDArray[np.uint16]:
+    """A grey calibration image: the image itself, or the median of a recording's first
+    frames, in the recording's own depth (uint16 for 10- to 16-bit frames)."""
     path = Path(path)
     if is_image(path):
         return to_grey(read_image(path), path)
-    frames = [f for _, f in zip(range(MEDIAN_FRAMES), (f for _, f in iter_frames(path)),
-                                strict=False)]
-    return np.median(np.stack(frames), axis=0).astype(np.uint8)
+    frames = np.stack([f for _, f in zip(range(MEDIAN_FRAMES), (f for _, f in iter_frames(path)),
+                                         strict=False)])
+    return np.median(frames, axis=0).astype(frames.dtype)
 
 
 def object_correspondences(obj: CalibrationObject, image: NDArray

@@ -35,11 +35,14 @@ class Column:
 
 @dataclass(frozen=True)
 class TableSchema:
-    """A named table: its columns in order and what one row is."""
+    """A named table: its columns in order and what one row is. ``implied`` gives the
+    columns added in later versions with the value every older table implies (a file
+    written before them is read with that value)."""
 
     name: str
     row: str
     columns: tuple[Column, ...]
+    implied: tuple[tuple[str, object], ...] = ()
 
     @property
     def names(self) -> list[str]:
@@ -55,6 +58,8 @@ class TableSchema:
         found = []
         for col in self.columns:
             if col.name not in names:
+                if col.name in dict(self.implied):
+                    continue
                 found.append(f"missing column {col.name!r} ({col.dtype}, {col.unit})")
                 continue
             have = types[col.name]
@@ -123,7 +128,7 @@ rmse_px float64 px | RMS reprojection error over both coordinates (DLTdv/easyWan
 condition_number float64 - | condition number of the normalised linear DLT system
 source string - | images (tagged object) or points (digitised)
 mirrored bool - | left-handed object frame: the camera model (r11..tz) maps its reflection y -> -y
-"""))
+"""), implied=(("mirrored", False),))  # gaptrack refused mirrored frames before the column
 
 DETECTIONS = TableSchema("detections", "tag detected in one frame of one camera", _cols(
     """
@@ -342,7 +347,11 @@ def read_table(path: str | Path, schema: TableSchema) -> pd.DataFrame:
     except (pa.ArrowInvalid, OSError) as err:
         raise InputError(f"not a readable Parquet file ({err})", path=path) from err
     _raise_problems(schema, table.schema, path)
-    return table.to_pandas()
+    frame = table.to_pandas()
+    for name, value in schema.implied:
+        if name not in frame:
+            frame[name] = value
+    return frame
 
 
 def _raise_problems(schema: TableSchema, arrow: pa.Schema, path) -> None:
@@ -362,7 +371,10 @@ def to_markdown() -> str:
     for schema in TABLES.values():
         parts.append(f"## `{schema.name}`\n\nOne row per {schema.row}.\n")
         parts.append("| column | dtype | unit | meaning |\n|---|---|---|---|")
-        parts.extend(f"| `{c.name}` | {c.dtype} | {c.unit} | {c.description} |"
+        implied = dict(schema.implied)
+        parts.extend(f"| `{c.name}` | {c.dtype} | {c.unit} | {c.description}"
+                     + (f" (tables written before this column: read as {implied[c.name]})"
+                        if c.name in implied else "") + " |"
                      for c in schema.columns)
         parts.append("")
     return "\n".join(parts)
