@@ -586,6 +586,87 @@ def validate(
         typer.echo(f"  s.d. {name}: {value:.3f}")
 
 
+track_app = typer.Typer(help="Where the track lies in the calibration frame.",
+                        no_args_is_help=True)
+app.add_typer(track_app, name="track")
+
+
+@track_app.command("locate")
+@reports_errors
+def track_locate(
+    config: Annotated[
+        Path | None, typer.Option(help="Session config with [[track.markers]] (markers).")
+    ] = None,
+    trial: Annotated[
+        str | None, typer.Option(help="Find the markers in this trial's first frames.")
+    ] = None,
+    images: Annotated[
+        list[Path] | None,
+        typer.Option(help="Find the markers in these images, one per camera (camera = stem); "
+                          "repeat the option."),
+    ] = None,
+    points: Annotated[
+        Path | None, typer.Option(help="Digitised edge corners instead (CSV name,x,y,z).")
+    ] = None,
+    calibration: Annotated[
+        Path | None,
+        typer.Option(help="calibration.parquet (default: calibrate from the config's images)."),
+    ] = None,
+    output: Annotated[
+        Path | None, typer.Option("-o", "--output", help="Write the [track] table (TOML).")
+    ] = None,
+    level_tolerance_mm: Annotated[
+        float, typer.Option(help="Warn when the surfaces' heights differ by more.")] = 1.0,
+    tilt_tolerance_deg: Annotated[
+        float, typer.Option(help="Warn when the surface is tilted by more.")] = 0.5,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+    force: Annotated[bool, typer.Option("--force", help="Overwrite the output.")] = False,
+) -> None:
+    """Measure the track's origin, yaw and tilt from markers or digitised edge points."""
+    import json
+    import math
+
+    from gaptrack.config import load_config
+    from gaptrack.io.atomic import check_writable, write_atomic
+    from gaptrack.reconstruct.locate import (
+        locate_from_points,
+        locate_session,
+        read_edge_points,
+    )
+
+    if (points is None) == (config is None):
+        raise typer.BadParameter("give --config (markers) or --points (edge corners)")
+    if output is not None:
+        check_writable(output, force=force)
+    tolerances = {"level_tolerance_m": level_tolerance_mm / 1e3,
+                  "tilt_tolerance": math.radians(tilt_tolerance_deg)}
+    if points is not None:
+        location = locate_from_points(read_edge_points(points), **tolerances)
+        source = f"the edge points in {points}"
+    else:
+        location, source = locate_session(load_config(config), trial=trial,
+                                          images=images or (), calibration=calibration,
+                                          **tolerances)
+    s = location.summary()
+    if as_json:
+        typer.echo(json.dumps({**s, "residuals": location.residuals.to_dict("records")}))
+    else:
+        typer.echo(f"track located from {source}:")
+        typer.echo("  origin_m = [{:.6f}, {:.6f}, {:.6f}], yaw_deg = {:.4f}".format(
+            *s["origin_m"], s["yaw_deg"]))
+        typer.echo(f"  tilt {s['tilt_deg']:.3f} deg (slope along x {s['slope_x_deg']:.3f}, "
+                   f"across {s['slope_y_deg']:.3f}), plane RMS {s['plane_rms_mm']:.3f} mm")
+        typer.echo(f"  far surface {s['height_difference_mm']:.3f} mm above the near one, "
+                   f"gap length {s['gap_length_m']:.4f} m")
+        typer.echo(location.residuals.to_string(index=False, float_format="%.3f"))
+    for warning in location.warnings:
+        typer.secho(f"warning: {warning}", err=True, fg=typer.colors.YELLOW)
+    if output is not None:
+        write_atomic(output, lambda p: p.write_text(location.to_toml(source)), force=force)
+        typer.echo(f"wrote {output} (use it with [track] located = \"{output.name}\")",
+                   err=as_json)
+
+
 template_app = typer.Typer(help="The paper's gap-traversal template (section 3.3).",
                            invoke_without_command=True)
 app.add_typer(template_app, name="template")

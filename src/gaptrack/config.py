@@ -12,8 +12,18 @@
     [track]                 # the track frame in the calibration frame
     origin_m = [0.10, 0.12, 0.0]      # near edge, centreline, surface height
     yaw_deg = 0.0                     # direction of track +x, about calibration z
+    # located = "track.toml"          # instead of origin_m and yaw_deg: the [track] table
+                                      # written by `gaptrack track locate` (relative path)
     width_m = 0.30
     gap_depth_m = 0.035
+
+    [[track.markers]]       # optional: BEEtags on the track surfaces, for `track locate`
+    tag_id = 33
+    side_m = 0.012                    # side of the tag's outer black square
+    surface = "near"                  # "near" or "far"
+    offset_m = [-0.02, 0.07]          # tag centre: x from the surface's gap edge (near:
+                                      # the track's x; far: x minus the gap length), y
+    yaw_deg = 0.0                     # optional: the tag's front from track +x toward +y
 
     [body]                  # see gaptrack.body.model
     ...
@@ -98,6 +108,31 @@ class TrackPlacement:
 
 
 @dataclass(frozen=True)
+class TrackMarker:
+    """A BEEtag stuck flat on a track surface at a known place (``[[track.markers]]``).
+
+    Attributes
+    ----------
+    tag_id : int
+    side_m : float
+        Side of the tag's outer black square.
+    surface : str
+        ``"near"`` or ``"far"``.
+    offset : ndarray, shape (2,)
+        The tag centre's ``x`` measured from its surface's gap edge (near: the track's
+        ``x``; far: the track's ``x`` minus the gap length) and its ``y`` from the centreline.
+    yaw : float
+        The tag's front (tag-frame +x) from track +x toward +y (rad).
+    """
+
+    tag_id: int
+    side_m: float
+    surface: str
+    offset: NDArray[np.float64]
+    yaw: float = 0.0
+
+
+@dataclass(frozen=True)
 class TrialEntry:
     """One trial of a session: its folder of videos and what is known about it.
 
@@ -127,6 +162,7 @@ class PipelineConfig:
     trials: tuple[TrialEntry, ...] = ()
     calibration: Mapping = field(default_factory=dict)
     classify: Mapping = field(default_factory=dict)
+    track_markers: tuple[TrackMarker, ...] = ()
 
     def offset(self, camera: str) -> int:
         return self.frame_offsets.get(camera, 0)
@@ -304,14 +340,8 @@ def _parse(data: Mapping, src: _Source) -> PipelineConfig:
                         hint="or leave it out to decode only the body's tag IDs")
     min_side = _number(session, "min_tag_side_px", "session.", src, 10.0)
     track = _table(data, "track", src)
-    origin = track.get("origin_m", [0.0, 0.0, 0.0])
-    if not isinstance(origin, list) or len(origin) != 3 or not all(map(_is_number, origin)):
-        raise src.error(f"track.origin_m must be a list of three numbers (got {origin!r})",
-                        "track.origin_m")
-    placement = TrackPlacement(np.asarray(origin, dtype=float),
-                               math.radians(_number(track, "yaw_deg", "track.", src, 0.0,
-                                                    positive=False)),
-                               _number(track, "width_m", "track.", src, 0.30),
+    origin, yaw = _placement(track, src)
+    placement = TrackPlacement(origin, yaw, _number(track, "width_m", "track.", src, 0.30),
                                _number(track, "gap_depth_m", "track.", src, float("nan")))
     body = load_body(_table(data, "body", src), path=src.path)
     classify = _table(data, "classify", src, required=False)
@@ -331,7 +361,83 @@ def _parse(data: Mapping, src: _Source) -> PipelineConfig:
                         hint="give the depth of the gap in metres, e.g. gap_depth_m = 0.035")
     return PipelineConfig(src.path, fps, tuple(cameras), placement, body, dict(offsets),
                           codebook, min_side, trials,
-                          _table(data, "calibration", src, required=False), classify)
+                          _table(data, "calibration", src, required=False), classify,
+                          _markers(track, src))
+
+
+def _origin_yaw(track: Mapping, src: _Source, prefix: str = "track."
+                ) -> tuple[NDArray[np.float64], float]:
+    origin = track.get("origin_m", [0.0, 0.0, 0.0])
+    if not isinstance(origin, list) or len(origin) != 3 or not all(map(_is_number, origin)):
+        raise src.error(f"{prefix}origin_m must be a list of three numbers (got {origin!r})",
+                        prefix + "origin_m")
+    return (np.asarray(origin, dtype=float),
+            math.radians(_number(track, "yaw_deg", prefix, src, 0.0, positive=False)))
+
+
+def _placement(track: Mapping, src: _Source) -> tuple[NDArray[np.float64], float]:
+    """Origin and yaw of ``[track]``: its own ``origin_m``, ``yaw_deg``, or those of the
+    ``[track]`` table of the file ``located`` names (``gaptrack track locate -o``)."""
+    if "located" not in track:
+        return _origin_yaw(track, src)
+    name = track["located"]
+    if not isinstance(name, str) or not name:
+        raise src.error(f"track.located must be a file name (got {name!r})", "track.located")
+    given = [k for k in ("origin_m", "yaw_deg") if k in track]
+    if given:
+        raise src.error(f"track.located and track.{given[0]} are both given", "track.located",
+                        hint="keep one: the located file or the hand-typed placement")
+    path = src.path.parent / name
+    try:
+        text = path.read_text()
+        located = tomllib.loads(text)
+    except (OSError, UnicodeDecodeError) as err:
+        raise src.error(f"track.located: cannot read {path} ({err})", "track.located",
+                        hint="write it with `gaptrack track locate ... -o` first") from err
+    except tomllib.TOMLDecodeError as err:
+        raise _syntax_error(err, text, path) from err
+    other = _Source(path, text)
+    table = _table(located, "track", other)
+    missing = [k for k in ("origin_m", "yaw_deg") if k not in table]
+    if missing:
+        raise other.error(f"missing key track.{missing[0]}", f"track.{missing[0]}",
+                          hint="the file `gaptrack track locate -o` writes has both")
+    return _origin_yaw(table, other)
+
+
+def _markers(track: Mapping, src: _Source) -> tuple[TrackMarker, ...]:
+    """The ``[[track.markers]]`` entries."""
+    listed = track.get("markers", [])
+    if not isinstance(listed, list) or not all(isinstance(e, dict) for e in listed):
+        raise src.error("track.markers must be a list of [[track.markers]] tables",
+                        "track.markers")
+    markers, seen = [], set()
+    for k, entry in enumerate(listed):
+        where = f"track.markers[{k}]."
+        unknown = sorted(set(entry) - {"tag_id", "side_m", "surface", "offset_m", "yaw_deg"})
+        if unknown:
+            raise src.error(f"unknown key {where}{unknown[0]} (keys: tag_id, side_m, surface, "
+                            "offset_m, yaw_deg)", where + unknown[0])
+        tag_id = entry.get("tag_id")
+        if not isinstance(tag_id, int) or isinstance(tag_id, bool) or tag_id < 0:
+            raise src.error(f"{where}tag_id must be a tag ID (got {tag_id!r})", where + "tag_id")
+        if tag_id in seen:
+            raise src.error(f"tag {tag_id} is listed twice in [[track.markers]]",
+                            where + "tag_id", hint="give every marker its own tag")
+        seen.add(tag_id)
+        surface = entry.get("surface")
+        if surface not in ("near", "far"):
+            raise src.error(f'{where}surface must be "near" or "far" (got {surface!r})',
+                            where + "surface")
+        offset = entry.get("offset_m")
+        if not isinstance(offset, list) or len(offset) != 2 or not all(map(_is_number, offset)):
+            raise src.error(f"{where}offset_m must be a list of two numbers, [x, y] (got "
+                            f"{offset!r})", where + "offset_m")
+        markers.append(TrackMarker(
+            tag_id, _number(entry, "side_m", where, src), surface,
+            np.asarray(offset, dtype=float),
+            math.radians(_number(entry, "yaw_deg", where, src, 0.0, positive=False))))
+    return tuple(markers)
 
 
 def _trials(data: Mapping, src: _Source) -> tuple[TrialEntry, ...]:

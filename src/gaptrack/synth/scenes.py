@@ -13,6 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gaptrack.calibration.objects import CalibrationObject
+from gaptrack.config import TrackMarker
 from gaptrack.geometry.rotations import euler_to_matrix
 from gaptrack.synth.hazards import Hazards
 from gaptrack.synth.presets import StudioPreset
@@ -93,6 +94,42 @@ def track_quads(preset: StudioPreset, gap_length_m: float, *, seed: int = 0) -> 
     quads.append(_top(x_near - reach, far_end + reach, -reach, reach, -depth,
                       _paper(_TABLE_ALBEDO, 256, rng, contrast=0.06)))
     quads.append(_backdrop(reach, depth))
+    return quads
+
+
+MARKER_IDS = (30991, 31432, 32030, 32330, 32410, 32560)
+"""Tags of the studio's track markers: the last six of the ``robust`` list (the grids and
+the accuracy object use the first 70)."""
+
+
+def track_markers(preset: StudioPreset) -> tuple[TrackMarker, ...]:
+    """The BEEtags the studio sticks on the track surfaces, for ``gaptrack track locate``.
+
+    Four on the near surface (7 % and 30 % of the view scale before the edge, 23 % either
+    side of the centreline, clear of the body's path) and two on the far surface (5 %
+    beyond its edge), each 4 % of the view scale wide; yawed by a few degrees, as stuck by
+    hand.
+    """
+    s = preset.view_scale_m
+    spots = [("near", -0.07, 0.23), ("near", -0.07, -0.23), ("near", -0.30, 0.23),
+             ("near", -0.30, -0.23), ("far", 0.05, 0.23), ("far", 0.05, -0.23)]
+    return tuple(TrackMarker(tag_id, 0.04 * s, surface, np.array([x * s, y * s]),
+                             np.radians(3.0 * (k - 2)))
+                 for k, (tag_id, (surface, x, y)) in enumerate(zip(MARKER_IDS, spots,
+                                                                   strict=True)))
+
+
+def marker_quads(markers: Sequence[TrackMarker], gap_length_m: float) -> list[Quad]:
+    """The markers lying on the track surfaces (far ones only beside a finite gap)."""
+    quads = []
+    for marker in markers:
+        if marker.surface == "far" and not np.isfinite(gap_length_m):
+            continue
+        x = marker.offset[0] + (gap_length_m if marker.surface == "far" else 0.0)
+        R = euler_to_matrix(marker.yaw, 0.0, 0.0)
+        centre = np.array([x, marker.offset[1], 2e-5])  # just above the surface
+        quads.append(_printed(tag_quad(marker.tag_id, marker.side_m, R, centre,
+                                       shade=_shade((0.0, 0.0, 1.0)))))
     return quads
 
 

@@ -32,6 +32,7 @@ import pandas as pd
 from numpy.typing import NDArray
 
 from gaptrack.calibration.objects import OBJECT_DIR, CalibrationObject, load_object
+from gaptrack.config import TrackMarker
 from gaptrack.errors import ConfigError, OutputExistsError
 from gaptrack.geometry.camera import Camera
 from gaptrack.geometry.rotations import matrix_to_euler
@@ -48,6 +49,8 @@ from gaptrack.synth.scenes import (
     Placement,
     body_quads,
     calibration_object_quads,
+    marker_quads,
+    track_markers,
     track_quads,
 )
 from gaptrack.synth.trial import PHASES, Motion, TrialSpec, simulate_motion
@@ -200,7 +203,8 @@ class TrialRender:
         self.times = np.arange(spec.n_frames) / preset.fps
         self.R, self.com = self.motion.pose(self.times)
         self.tag_centres = self.com + self.R @ np.asarray(preset.body.tag_offset_m)
-        static = track_quads(preset, spec.gap_length_m, seed=settings.seed)
+        static = (track_quads(preset, spec.gap_length_m, seed=settings.seed)
+                  + marker_quads(track_markers(preset), spec.gap_length_m))
         self._renderers = [Renderer(c, static, supersample=settings.supersample)
                            for c in cameras]
         self._rng = np.random.default_rng(settings.seed + 1)
@@ -425,6 +429,18 @@ def body_toml(preset: StudioPreset) -> list[str]:
             f"size_m = {body.tag_size_m}", f"position_m = [{offset}]", ""]
 
 
+def markers_toml(markers: Sequence[TrackMarker]) -> list[str]:
+    """``[[track.markers]]`` tables of track markers (``gaptrack track locate``)."""
+    lines = ["# BEEtags on the track surfaces (x from the surface's gap edge), for "
+             "`gaptrack track locate`"]
+    for m in markers:
+        lines += ["[[track.markers]]", f"tag_id = {m.tag_id}", f"side_m = {m.side_m:.6f}",
+                  f'surface = "{m.surface}"',
+                  f"offset_m = [{m.offset[0]:.6f}, {m.offset[1]:.6f}]",
+                  f"yaw_deg = {np.degrees(m.yaw):.6f}", ""]
+    return lines
+
+
 def _session_toml(preset: StudioPreset, trials, cameras, placement: Placement) -> str:
     """The pipeline config of a studio session (track placed in the calibration frame)."""
     # the calibration (object) frame relates to the track frame by X_track = R X_obj + p,
@@ -439,7 +455,7 @@ def _session_toml(preset: StudioPreset, trials, cameras, placement: Placement) -
         "[track]", "# the track frame in the calibration frame: origin and yaw of +x",
         f"origin_m = [{origin[0]:.6f}, {origin[1]:.6f}, {origin[2]:.6f}]", "yaw_deg = 0.0",
         f"width_m = {preset.track_width_m}", f"gap_depth_m = {preset.gap_depth_m:.6f}", "",
-        *body_toml(preset),
+        *markers_toml(track_markers(preset)), *body_toml(preset),
     ]
     for name, spec in trials:
         gap = "inf" if not np.isfinite(spec.gap_length_m) else f"{spec.gap_length_m:.6f}"
