@@ -110,7 +110,8 @@ def _config(tmp_path, track: str) -> str:
     path = tmp_path / "session.toml"
     path.write_text('[session]\nfps = 500.0\ncameras = ["a", "b"]\n\n[track]\n' + track
                     + '\n[body]\nname = "x"\nlength_m = 0.05\nmass_kg = 0.002\n'
-                    'hip_height_m = 0.005\nbox_m = [0.05, 0.02, 0.01]\n\n[[body.tags]]\nid = 1\nsize_m = 0.01\n'
+                    'hip_height_m = 0.005\nbox_m = [0.05, 0.02, 0.01]\n\n[[body.tags]]\n'
+                    'id = 1\nsize_m = 0.01\n'
                     'position_m = [0.0, 0.0, 0.0]\n')
     return path
 

@@ -21,12 +21,14 @@ from tests.test_detect import IDS, finish, render, square
 def trial_frames(tmp_path_factory) -> list[np.ndarray]:
     """24 frames of a clean studio animal trial (one dorsal camera), read back from its
     video: the tracking tests need the tag readable in every frame, which the realistic
-    animal's antenna prevents for part of each stride."""
+    animal's antenna prevents for part of each stride, and no other tag (no track
+    markers)."""
     out = tmp_path_factory.mktemp("trial")
     camera = ANIMAL.cameras()[0]
     spec = TrialSpec(gap_length_m=0.025, speed_m_s=ANIMAL.speed_m_s, n_frames=24)
     render_trial(ANIMAL, spec, out, "t", [camera],
-                 RenderSettings(supersample=2, hazards=Hazards.none()), force=True)
+                 RenderSettings(supersample=2, hazards=Hazards.none(), track_markers=False),
+                 force=True)
     return [frame for _, frame in iter_frames(out / f"{camera.name}.mp4")]
 
 

@@ -615,10 +615,10 @@ def trial_frames(
     """Frames of a studio gap trial rendered in memory, for speed benchmarks.
 
     Each item maps the preset's three camera names to that frame's uint8 image:
-    textured track and table, the moving body with its tag, as the studio's videos show
-    them before H.264 (``hazards.crf`` does not apply; hazards default to the
-    preset's). The default trial runs at the preset's speed and 10 degrees of pitch over
-    a gap of 0.8 body lengths, reaching the edge half-way through.
+    textured track and table (no track markers), the moving body with its tag, as the
+    studio's videos show them before H.264 (``hazards.crf`` does not apply; hazards
+    default to the preset's). The default trial runs at the preset's speed and 10 degrees
+    of pitch over a gap of 0.8 body lengths, reaching the edge half-way through.
     """
     if spec is None:
         spec = TrialSpec(0.8 * preset.body.length_m, preset.speed_m_s, np.radians(10.0),
@@ -626,6 +626,8 @@ def trial_frames(
     elif spec.n_frames != n_frames:
         raise InputError(f"spec has {spec.n_frames} frames, not n_frames = {n_frames}")
     cameras = preset.cameras()
-    settings = RenderSettings(supersample=supersample, seed=seed, hazards=hazards)
+    # no track markers: the frames the benchmarks of docs/benchmarks.md were measured on
+    settings = RenderSettings(supersample=supersample, seed=seed, hazards=hazards,
+                              track_markers=False)
     for images, _ in TrialRender(preset, spec, cameras, settings).frames():
         yield {c.name: image for c, image in zip(cameras, images, strict=True)}

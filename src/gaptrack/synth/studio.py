@@ -94,6 +94,9 @@ class RenderSettings:
     hazards : Hazards or None
         Footage hazards (:mod:`gaptrack.synth.hazards`); None: the preset's. The
         calibration images share the cameras' exposure and focus (white level, blur).
+    track_markers : bool
+        Render the BEEtags stuck on the track (:func:`gaptrack.synth.scenes.track_markers`)
+        in the trial frames.
     """
 
     supersample: int = 3
@@ -103,6 +106,7 @@ class RenderSettings:
     gain: float = 1.0
     seed: int = 0
     hazards: Hazards | None = None
+    track_markers: bool = True
 
     def resolved(self, preset: StudioPreset | None = None) -> RenderSettings:
         """These settings with ``hazards`` filled in: the preset's (no preset: none)."""
@@ -203,8 +207,9 @@ class TrialRender:
         self.times = np.arange(spec.n_frames) / preset.fps
         self.R, self.com = self.motion.pose(self.times)
         self.tag_centres = self.com + self.R @ np.asarray(preset.body.tag_offset_m)
-        static = (track_quads(preset, spec.gap_length_m, seed=settings.seed)
-                  + marker_quads(track_markers(preset), spec.gap_length_m))
+        static = track_quads(preset, spec.gap_length_m, seed=settings.seed)
+        if settings.track_markers:
+            static += marker_quads(track_markers(preset), spec.gap_length_m)
         self._renderers = [Renderer(c, static, supersample=settings.supersample)
                            for c in cameras]
         self._rng = np.random.default_rng(settings.seed + 1)
@@ -409,7 +414,8 @@ def render_toml(preset: StudioPreset, settings: RenderSettings) -> str:
              "[render]", f'preset = "{preset.name}"', f"supersample = {settings.supersample}",
              f"max_shutter_samples = {settings.max_shutter_samples}",
              f"noise_sigma = {settings.noise_sigma!r}", f"vignetting = {settings.vignetting!r}",
-             f"gain = {settings.effective_gain!r}", f"seed = {settings.seed}", ""]
+             f"gain = {settings.effective_gain!r}", f"seed = {settings.seed}",
+             f"track_markers = {str(settings.track_markers).lower()}", ""]
     return "\n".join(lines) + "\n" + settings.hazards.to_toml()
 
 
