@@ -636,6 +636,8 @@ def track_locate(
 
     if (points is None) == (config is None):
         raise typer.BadParameter("give --config (markers) or --points (edge corners)")
+    if points is not None and (trial is not None or images):
+        raise typer.BadParameter("--trial and --images find markers: give them with --config")
     if output is not None:
         check_writable(output, force=force)
     tolerances = {"level_tolerance_m": level_tolerance_mm / 1e3,
