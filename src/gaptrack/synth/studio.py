@@ -32,6 +32,7 @@ import pandas as pd
 from numpy.typing import NDArray
 
 from gaptrack.calibration.objects import OBJECT_DIR, CalibrationObject, load_object
+from gaptrack.config import TrackMarker
 from gaptrack.errors import ConfigError, OutputExistsError
 from gaptrack.geometry.camera import Camera
 from gaptrack.geometry.rotations import matrix_to_euler
@@ -48,6 +49,8 @@ from gaptrack.synth.scenes import (
     Placement,
     body_quads,
     calibration_object_quads,
+    marker_quads,
+    track_markers,
     track_quads,
 )
 from gaptrack.synth.trial import PHASES, Motion, TrialSpec, simulate_motion
@@ -91,6 +94,9 @@ class RenderSettings:
     hazards : Hazards or None
         Footage hazards (:mod:`gaptrack.synth.hazards`); None: the preset's. The
         calibration images share the cameras' exposure and focus (white level, blur).
+    track_markers : bool
+        Render the BEEtags stuck on the track (:func:`gaptrack.synth.scenes.track_markers`)
+        in the trial frames.
     """
 
     supersample: int = 3
@@ -100,6 +106,7 @@ class RenderSettings:
     gain: float = 1.0
     seed: int = 0
     hazards: Hazards | None = None
+    track_markers: bool = True
 
     def resolved(self, preset: StudioPreset | None = None) -> RenderSettings:
         """These settings with ``hazards`` filled in: the preset's (no preset: none)."""
@@ -201,6 +208,8 @@ class TrialRender:
         self.R, self.com = self.motion.pose(self.times)
         self.tag_centres = self.com + self.R @ np.asarray(preset.body.tag_offset_m)
         static = track_quads(preset, spec.gap_length_m, seed=settings.seed)
+        if settings.track_markers:
+            static += marker_quads(track_markers(preset), spec.gap_length_m)
         self._renderers = [Renderer(c, static, supersample=settings.supersample)
                            for c in cameras]
         self._rng = np.random.default_rng(settings.seed + 1)
@@ -405,7 +414,8 @@ def render_toml(preset: StudioPreset, settings: RenderSettings) -> str:
              "[render]", f'preset = "{preset.name}"', f"supersample = {settings.supersample}",
              f"max_shutter_samples = {settings.max_shutter_samples}",
              f"noise_sigma = {settings.noise_sigma!r}", f"vignetting = {settings.vignetting!r}",
-             f"gain = {settings.effective_gain!r}", f"seed = {settings.seed}", ""]
+             f"gain = {settings.effective_gain!r}", f"seed = {settings.seed}",
+             f"track_markers = {str(settings.track_markers).lower()}", ""]
     return "\n".join(lines) + "\n" + settings.hazards.to_toml()
 
 
@@ -425,6 +435,18 @@ def body_toml(preset: StudioPreset) -> list[str]:
             f"size_m = {body.tag_size_m}", f"position_m = [{offset}]", ""]
 
 
+def markers_toml(markers: Sequence[TrackMarker]) -> list[str]:
+    """``[[track.markers]]`` tables of track markers (``gaptrack track locate``)."""
+    lines = ["# BEEtags on the track surfaces (x from the surface's gap edge), for "
+             "`gaptrack track locate`"]
+    for m in markers:
+        lines += ["[[track.markers]]", f"tag_id = {m.tag_id}", f"side_m = {m.side_m:.6f}",
+                  f'surface = "{m.surface}"',
+                  f"offset_m = [{m.offset[0]:.6f}, {m.offset[1]:.6f}]",
+                  f"yaw_deg = {np.degrees(m.yaw):.6f}", ""]
+    return lines
+
+
 def _session_toml(preset: StudioPreset, trials, cameras, placement: Placement) -> str:
     """The pipeline config of a studio session (track placed in the calibration frame)."""
     # the calibration (object) frame relates to the track frame by X_track = R X_obj + p,
@@ -439,7 +461,7 @@ def _session_toml(preset: StudioPreset, trials, cameras, placement: Placement) -
         "[track]", "# the track frame in the calibration frame: origin and yaw of +x",
         f"origin_m = [{origin[0]:.6f}, {origin[1]:.6f}, {origin[2]:.6f}]", "yaw_deg = 0.0",
         f"width_m = {preset.track_width_m}", f"gap_depth_m = {preset.gap_depth_m:.6f}", "",
-        *body_toml(preset),
+        *markers_toml(track_markers(preset)), *body_toml(preset),
     ]
     for name, spec in trials:
         gap = "inf" if not np.isfinite(spec.gap_length_m) else f"{spec.gap_length_m:.6f}"
