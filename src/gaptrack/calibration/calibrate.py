@@ -311,16 +311,46 @@ def calibrate_images(obj: CalibrationObject, images: Mapping[str, str | Path], *
         Estimate lens distortion jointly with the camera (default).
     distortion_terms : sequence of str
         Which of ``k1, k2, p1, p2, k3`` to estimate.
+
+    Raises
+    ------
+    GeometryError
+        For the first camera the object cannot calibrate (:func:`calibrate_each` leaves
+        such cameras out instead).
     """
-    out = []
+    cals, failed = calibrate_each(obj, images, estimate_distortion=estimate_distortion,
+                                  distortion_terms=distortion_terms)
+    if failed:
+        raise next(iter(failed.values()))
+    return cals
+
+
+def calibrate_each(obj: CalibrationObject, images: Mapping[str, str | Path], *,
+                   estimate_distortion: bool = True,
+                   distortion_terms: Sequence[str] = GRID_DISTORTION,
+                   ) -> tuple[list[CameraCalibration], dict[str, GeometryError]]:
+    """Calibrate every camera that the object's image can calibrate, leaving out the rest.
+
+    Parameters are those of :func:`calibrate_images`.
+
+    Returns
+    -------
+    cals : the calibrated cameras, in the order of ``images``.
+    failed : camera name -> why it could not be calibrated (too few of the object's tags
+        seen, e.g. a side camera that sees every tower top edge-on, or a failed fit).
+    """
+    out, failed = [], {}
     for name, path in images.items():
         image = calibration_image(path)
         xyz, uv, labels = object_correspondences(obj, image)
         n_tags = len(labels) // 4
         if n_tags * 4 < max(MIN_POINTS, 16 if estimate_distortion else MIN_POINTS):
-            raise GeometryError(f"camera {name}: found {n_tags} of the object's "
-                                f"{len(obj.tags)} tags, too few to calibrate", path=path,
-                                hint="check that the image shows the calibration object")
+            failed[name] = GeometryError(f"camera {name}: found {n_tags} of the object's "
+                                         f"{len(obj.tags)} tags, too few to calibrate",
+                                         path=path, hint="check that the image shows the "
+                                         "calibration object; a side camera sees tags on "
+                                         "tower sides (docs/calibration.md)")
+            continue
         try:
             out.append(calibrate_camera(name, xyz, uv, width=image.shape[1],
                                         height=image.shape[0],
@@ -329,9 +359,9 @@ def calibrate_images(obj: CalibrationObject, images: Mapping[str, str | Path], *
                                         source="images",
                                         outlier_min_px=DETECTED_OUTLIER_PX))
         except GeometryError as err:
-            raise GeometryError(f"camera {name}: {err.message}", path=path,
-                                hint=err.hint) from err
-    return out
+            failed[name] = GeometryError(f"camera {name}: {err.message}", path=path,
+                                         hint=err.hint)
+    return out, failed
 
 
 def calibration_frame(cals: Sequence[CameraCalibration]) -> pd.DataFrame:

@@ -1,10 +1,16 @@
 """Calibration objects: Lego-brick grids described in Lego units, and plain point lists.
 
 A Lego grid file (TOML, see ``calibration/*.toml``) gives the stud pitch and brick/plate
-heights, the baseplate and a list of towers; each tower top carries a BEEtag whose four
-corners and centre are known 3-D points. The object frame has its origin at the
-baseplate's corner, x and y along the stud rows, z up from the baseplate's top surface.
-A tag lies flat on its tower, centred, its front (tag-frame x) along object +x.
+heights, the baseplate and a list of towers; a tower carries BEEtags whose four corners
+and centre are known 3-D points. The object frame has its origin at the baseplate's
+corner, x and y along the stud rows, z up from the baseplate's top surface.
+
+A tag's ``face`` says where on its tower it sits (:data:`FACES`): ``top`` (the default)
+lies flat on the tower, centred, its front (tag-frame x) along object +x; a side face
+(``+x``, ``-x``, ``+y``, ``-y``) carries it upright, centred across the face and with its
+printed square (one white cell around the black one) reaching the tower's top edge, its
+tag-frame z along the face's outward normal and y up (object +z), so that seen from
+outside the tag reads upright (:func:`face_rotation`).
 """
 
 from __future__ import annotations
@@ -33,6 +39,46 @@ def _object_dir() -> Path:
 
 OBJECT_DIR = _object_dir()
 
+FACES: dict[str, tuple[float, float, float]] = {
+    "top": (0.0, 0.0, 1.0), "+x": (1.0, 0.0, 0.0), "-x": (-1.0, 0.0, 0.0),
+    "+y": (0.0, 1.0, 0.0), "-y": (0.0, -1.0, 0.0)}
+"""The tower faces a tag may sit on, with their outward normals (object frame)."""
+
+PRINTED_CELLS = 11 / 9
+"""Printed side of a tag over its size: the black square's 9 cells and a white one round."""
+
+
+def face_rotation(face: str) -> NDArray[np.float64]:
+    """Tag-to-object rotation of a tag on ``face``: columns tag x, y, z in the object frame.
+
+    ``top``: the identity. A side face: z the outward normal, y object +z (up),
+    x = y cross z (to the right, seen from outside).
+    """
+    n = np.array(FACES[face])
+    if face == "top":
+        return np.eye(3)
+    up = np.array([0.0, 0.0, 1.0])
+    return np.column_stack([np.cross(up, n), up, n])
+
+
+def _face_tag(tag_id: int, size: float, face: str, lo: NDArray, hi: NDArray
+              ) -> TagPlacement | str:
+    """The placement of a tag on a tower face, or why it does not fit."""
+    mid = (lo + hi) / 2
+    if face == "top":
+        if size > min(hi[0] - lo[0], hi[1] - lo[1]) + 1e-12:
+            return "larger than the tower top"
+        return TagPlacement(tag_id, size, np.eye(3), np.array([mid[0], mid[1], hi[2]]))
+    axis = 0 if face[1] == "x" else 1
+    width = hi[1 - axis] - lo[1 - axis]
+    printed = size * PRINTED_CELLS
+    if size > width + 1e-12 or printed > hi[2] + 1e-12:
+        return (f"larger than the tower's {face} face ({1e3 * width:g} mm wide, "
+                f"{1e3 * hi[2]:g} mm high; the printed tag is {1e3 * printed:g} mm)")
+    centre = mid.copy()
+    centre[axis] = hi[axis] if face[0] == "+" else lo[axis]
+    centre[2] = hi[2] - printed / 2
+    return TagPlacement(tag_id, size, face_rotation(face), centre)
 
 
 @dataclass(frozen=True)
@@ -158,15 +204,31 @@ def _lego_grid(data: dict, path: Path) -> CalibrationObject:
             raise ConfigError(f"{where[:-1]} does not fit on the baseplate", path=path)
         if height > 0:
             towers.append(Tower(lo, hi))
+        specs = []  # (where, id, size, face)
         if "tag_id" in tower:
-            size = float(_get(tower, "tag_size_mm", path, (int, float), where)) / 1000
-            if size > min(hi[0] - lo[0], hi[1] - lo[1]) + 1e-12:
-                raise ConfigError(f"{where}tag_size_mm is larger than the tower top", path=path)
-            centre = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, height])
-            tags.append(TagPlacement(int(tower["tag_id"]), size, np.eye(3), centre))
+            specs.append((where, int(_get(tower, "tag_id", path, int, where)),
+                          float(_get(tower, "tag_size_mm", path, (int, float), where)),
+                          tower.get("face", "top")))
+        for j, spec in enumerate(_get(tower, "tag", path, list, where) if "tag" in tower
+                                 else []):
+            at_tag = f"{where}tag[{j}]."
+            if not isinstance(spec, dict):
+                raise ConfigError(f"{at_tag[:-1]} must be a table (id, size_mm, face)",
+                                  path=path)
+            specs.append((at_tag, int(_get(spec, "id", path, int, at_tag)),
+                          float(_get(spec, "size_mm", path, (int, float), at_tag)),
+                          spec.get("face", "top")))
+        for at_tag, tag_id, size_mm, face in specs:
+            if face not in FACES:
+                raise ConfigError(f"{at_tag}face is {face!r}; faces: {', '.join(FACES)}",
+                                  path=path)
+            placed = _face_tag(tag_id, size_mm / 1000, face, lo, hi)
+            if isinstance(placed, str):
+                raise ConfigError(f"{at_tag}tag {tag_id} is {placed}", path=path)
+            tags.append(placed)
     ids = [t.tag_id for t in tags]
     if len(set(ids)) != len(ids):
-        raise ConfigError("a tag ID appears on two towers", path=path)
+        raise ConfigError("a tag ID appears twice in the object", path=path)
     labels, points = [], []
     for tag in tags:
         for i, corner in enumerate(tag.corners()):

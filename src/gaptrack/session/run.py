@@ -24,10 +24,10 @@ from typing import Any
 import pandas as pd
 
 from gaptrack import __version__
-from gaptrack.calibration.calibrate import calibrate_images, read_mirrored, write_calibration
+from gaptrack.calibration.calibrate import calibrate_each, read_mirrored, write_calibration
 from gaptrack.calibration.objects import OBJECT_DIR, load_object
 from gaptrack.config import PipelineConfig
-from gaptrack.errors import ConfigError, GaptrackError, InputError
+from gaptrack.errors import ConfigError, GaptrackError, GeometryError, InputError
 from gaptrack.io.atomic import check_writable, folder_lock, remove_partials
 from gaptrack.io.tables import CALIBRATION as CALIBRATION_TABLE
 from gaptrack.io.tables import SESSION, TRIAL, read_table, write_table
@@ -45,6 +45,8 @@ from gaptrack.workers import DETECTION_MODULES, TRIAL_MODULES, start_workers
 
 RUN_LOG = "run.log"
 CALIBRATION = "calibration.parquet"
+LEFT_OUT_SEPARATOR = " :: "
+"""Between a left-out camera's name and its reason in the manifest's calibration warnings."""
 _log = logging.getLogger("gaptrack.session")
 _PANDAS_DTYPES = {"int64": "int64", "float64": "float64", "string": "string", "bool": "bool"}
 
@@ -84,11 +86,23 @@ def _object_file(base: Path, name: str) -> Path:
     return path
 
 
-def session_calibration(config: PipelineConfig, out: Path, *, force: bool) -> Path:
+def session_calibration(config: PipelineConfig, out: Path, *, force: bool
+                        ) -> tuple[Path, dict[str, str]]:
     """Calibrate from the config's ``[calibration]`` images into ``out/calibration.parquet``.
 
     Skipped when the images and the object file are unchanged since the last run (unless
-    ``force``). Returns the calibration's path.
+    ``force``). A camera the object cannot calibrate (too few of its tags seen, e.g. a
+    side camera that sees every tower top edge-on) is left out of the table.
+
+    Returns
+    -------
+    path : the calibration's path.
+    left_out : camera -> why it was not calibrated (one line), also on a cached run.
+
+    Raises
+    ------
+    GeometryError
+        If fewer than two cameras (one for a one-camera config) could be calibrated.
     """
     spec = config.calibration
     if "object" not in spec or "images" not in spec:
@@ -102,14 +116,25 @@ def session_calibration(config: PipelineConfig, out: Path, *, force: bool) -> Pa
     manifest = Manifest.read(out)
     if not force and manifest.up_to_date("calibration", key):
         _log.info("calibration: cached (%s)", out / CALIBRATION)
-        return out / CALIBRATION
+        left_out = dict(w.split(LEFT_OUT_SEPARATOR, 1)
+                        for w in manifest.warnings("calibration"))
+        return out / CALIBRATION, left_out
     start = time.perf_counter()
     manifest.record("calibration", PENDING, [CALIBRATION])
-    cals = calibrate_images(load_object(obj), images)
+    cals, failed = calibrate_each(load_object(obj), images)
+    left_out = {name: err.message.removeprefix(f"camera {name}: ")
+                for name, err in failed.items()}
+    if len(cals) < min(2, len(images)):
+        raise GeometryError(
+            f"{len(cals)} of {len(images)} cameras calibrated, 2 are needed for 3-D: "
+            + "; ".join(f"{n}: {why}" for n, why in left_out.items()),
+            hint="check that every camera's image shows the calibration object (side "
+            "cameras: tags on tower sides, docs/calibration.md), or pass --calibration")
     write_calibration(cals, out / CALIBRATION, force=True)
-    manifest.record("calibration", key, [CALIBRATION])
+    manifest.record("calibration", key, [CALIBRATION],
+                    [f"{n}{LEFT_OUT_SEPARATOR}{why}" for n, why in left_out.items()])
     _log.info("calibration: run, %d cameras, %.2f s", len(cals), time.perf_counter() - start)
-    return out / CALIBRATION
+    return out / CALIBRATION, left_out
 
 
 def cluster_options(config: PipelineConfig) -> dict[str, Any]:
@@ -232,14 +257,19 @@ def reconstruct_session(config: PipelineConfig, out: str | Path, *,
                 _log.info("removed %d temporary file(s) of an interrupted run: %s", len(removed),
                           ", ".join(str(p) for p in removed))
             try:
-                cal = Path(calibration) if calibration is not None else session_calibration(
-                    config, out, force=force)
+                if calibration is None:
+                    cal, left_out = session_calibration(config, out, force=force)
+                else:
+                    cal, left_out = Path(calibration), {}
+                for camera, why in left_out.items():
+                    _log.warning("calibration: camera %s left out of the 3-D (its video "
+                                 "stays in the recordings): %s", camera, why)
                 working = config.for_calibration(read_mirrored(cal))  # track placement
             except GaptrackError as err:
                 _log.error("calibration failed: %s", err)
                 raise
-            tasks = [TrialTask(working, t, cal, out / t.name, force, recording, inner)
-                     for t in config.trials]
+            tasks = [TrialTask(working, t, cal, out / t.name, force, recording, inner,
+                               tuple(left_out.items())) for t in config.trials]
             reports: dict[str, TrialReport] = {}
             try:
                 for report in run_tasks(run_trial, tasks, jobs=jobs, scheduler=scheduler,

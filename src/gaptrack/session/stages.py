@@ -100,6 +100,9 @@ class TrialTask:
     force : recompute every stage and overwrite any existing file.
     recording : also write ``recording.rrd``.
     jobs : worker processes for detection within the trial.
+    left_out : ``(camera, reason)`` of the config's cameras the calibration left out; such
+        cameras (and any other camera missing from the calibration) are left out of the
+        detections and the 3-D, with a warning, and their videos go into the recording.
     """
 
     config: PipelineConfig
@@ -109,6 +112,7 @@ class TrialTask:
     force: bool = False
     recording: bool = True
     jobs: int = 1
+    left_out: tuple[tuple[str, str], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -266,7 +270,14 @@ class _TrialRun:
                       force=task.force)
         videos, warnings = find_videos(trial.folder, config.cameras)
         cameras = read_calibration(task.calibration)
-        by_camera, input_warnings, config = check_inputs(list(videos.values()), cameras, config)
+        calibrated = {c.name for c in cameras}
+        why = dict(task.left_out)
+        uncalibrated = {c: v for c, v in videos.items() if c not in calibrated}
+        warnings += [f"camera {c} left out of the 3-D (not calibrated: "
+                     f"{why.get(c, 'not in the calibration')}); its video is in the recording"
+                     for c in uncalibrated]
+        by_camera, input_warnings, config = check_inputs(
+            [v for c, v in videos.items() if c in calibrated], cameras, config)
         self.config = config
         self.warnings += warnings + input_warnings
         task.out.mkdir(parents=True, exist_ok=True)
@@ -289,8 +300,9 @@ class _TrialRun:
         else:
             self.warnings.append("no gap length: kinematics and outcome skipped")
         if task.recording:
-            self.stage("recording", stage_key("recording", key),
-                       lambda: self._recording(by_camera, cameras))
+            self.stage("recording", stage_key("recording", key, {
+                c: media_digest(v) for c, v in uncalibrated.items()}),
+                lambda: self._recording({**by_camera, **uncalibrated}, cameras))
 
     def _detect(self, by_camera: Mapping[str, Path], cameras: Sequence[Camera],
                 fit_poses: bool) -> list[str]:
@@ -329,7 +341,7 @@ class _TrialRun:
         warning = gap_length_warning(trial.gap_length_m, self.config.body.template.length_m)
         return [warning] if warning else []
 
-    def _recording(self, by_camera: Mapping[str, Path], cameras: Sequence[Camera]) -> list[str]:
+    def _recording(self, videos: Mapping[str, Path], cameras: Sequence[Camera]) -> list[str]:
         from gaptrack.viz import write_recording
 
         trial = self.task.trial
@@ -338,7 +350,7 @@ class _TrialRun:
                              kinematics=self.table("kinematics") if gap else None,
                              trial=self.table("trial") if gap else None)
         write_recording(self.task.out / "recording.rrd", cameras=cameras,
-                        config=self.config, videos=by_camera, result=result,
+                        config=self.config, videos=videos, result=result,
                         trial_name=trial.name, gap_length_m=trial.gap_length_m if gap else None)
         return []
 

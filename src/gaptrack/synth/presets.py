@@ -48,6 +48,10 @@ class StudioPreset:
 
     ``hazards`` are the footage conditions its sessions are rendered with by default
     (:class:`gaptrack.synth.hazards.Hazards`; the render settings may override them).
+    ``grid`` names a calibration object of ``calibration/`` or is a ``.toml`` file's path.
+    ``lateral_elevation_deg`` puts the lateral camera that many degrees above the surface
+    (default: about 30), as a side camera (``10``-``15``) that sees the grid's tower tops
+    edge-on.
     """
 
     name: str
@@ -69,6 +73,7 @@ class StudioPreset:
     distortion: tuple[float, float, float, float, float] = (-0.08, 0.02, 0.0, 0.0, 0.0)
     lateral_distortion: tuple[float, float, float, float, float] = (0.05, 0.0, 0.0, 0.0, 0.0)
     grid: str = "lego-grid-animal"
+    lateral_elevation_deg: float | None = None
     hazards: Hazards = field(default_factory=Hazards.none)
     extra: dict = field(default_factory=dict)
 
@@ -93,9 +98,15 @@ class StudioPreset:
                            dist=np.array(self.distortion) * 0.8),
         ]
         # the lateral camera looks across the track from 30 degrees above the surface,
-        # so that it also sees the tags on the body and on the calibration grid
-        lateral = Camera.look_at("lateral", [0.15 * s, -1.15 * h, 0.66 * h],
-                                 [0.15 * s, 0.0, -0.05 * s], width=self.width,
+        # so that it also sees the tags on the body and on the calibration grid (or from
+        # ``lateral_elevation_deg``, at the same distance from its aim point)
+        aim = np.array([0.15 * s, 0.0, -0.05 * s])
+        position = np.array([0.15 * s, -1.15 * h, 0.66 * h])
+        if self.lateral_elevation_deg is not None:
+            e = np.radians(self.lateral_elevation_deg)
+            position = aim + np.linalg.norm(position - aim) * np.array([0.0, -np.cos(e),
+                                                                        np.sin(e)])
+        lateral = Camera.look_at("lateral", position, aim, width=self.width,
                                  height=self.height, focal_px=focal * 1.25,
                                  dist=self.lateral_distortion)
         return [*dorsal, lateral]

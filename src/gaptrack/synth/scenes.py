@@ -162,9 +162,9 @@ class Placement:
 def calibration_object_quads(obj: CalibrationObject, placement: Placement) -> list[Quad]:
     """A Lego grid (baseplate, towers, tags) placed in the track frame, on a table."""
     quads: list[Quad] = []
-    sink = np.array([0.0, 0.0, 2e-5])  # tower tops sit just below their tags
+    sink = 2e-5  # tower faces sit just inside their tags (tops and sides)
     for k, tower in enumerate(obj.towers):
-        lo, hi = tower.lo, tower.hi - sink
+        lo, hi = tower.lo + np.array([sink, sink, 0.0]), tower.hi - sink
         centre = placement.apply((lo + hi) / 2)
         albedo = obj.albedo if k == 0 else 0.35 + 0.3 * ((k * 7) % 5) / 4
         quads.extend(box_quads(centre, hi - lo, R=placement.R, albedo=albedo, light_dir=LIGHT))

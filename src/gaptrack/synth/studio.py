@@ -365,7 +365,8 @@ def simulate_session(preset: StudioPreset, trials: Sequence[tuple[str, TrialSpec
         raise OutputExistsError("a session already exists here", path=out,
                                 hint="pass --force to overwrite it, or choose another folder")
     cameras = preset.cameras()
-    obj_path = OBJECT_DIR / f"{preset.grid}.toml"
+    obj_path = (Path(preset.grid) if preset.grid.endswith(".toml")
+                else OBJECT_DIR / f"{preset.grid}.toml")
     obj = load_object(obj_path)
     placement = grid_placement(obj, preset)
     (out / "calibration").mkdir(parents=True, exist_ok=True)

@@ -230,8 +230,9 @@ def _log_cameras(rec: rr.RecordingStream, cameras: Sequence[Camera],
 
 
 def _log_video(rec: rr.RecordingStream, camera: str, path: Path, config: PipelineConfig,
-               n_frames: int, workdir: Path) -> None:
-    entity = f"world/cameras/{camera}/video"
+               n_frames: int, workdir: Path, entity: str | None = None) -> None:
+    """A camera's video at ``entity`` (default: under the camera's pinhole), by trial frame."""
+    entity = entity or f"world/cameras/{camera}/video"
     asset = rr.AssetVideo(contents=_video_bytes(Path(path), config.fps, workdir),
                           media_type="video/mp4")
     rec.log(entity, asset, static=True)
@@ -411,10 +412,12 @@ def _info_markdown(trial_name: str, trial_info: Mapping[str, Any] | None,
 
 
 def trial_blueprint(camera_names: Sequence[str], *,
-                    eye: tuple[ArrayLike, ArrayLike] | None = None) -> rrb.Blueprint:
+                    eye: tuple[ArrayLike, ArrayLike] | None = None,
+                    uncalibrated: Sequence[str] = ()) -> rrb.Blueprint:
     """The default layout: 3-D track and plots on the left, one image per camera right.
 
-    ``eye`` is the 3-D view's initial ``(position, look_target)`` in the track frame.
+    ``eye`` is the 3-D view's initial ``(position, look_target)`` in the track frame;
+    ``uncalibrated`` cameras' videos (``videos/<camera>``) follow the calibrated ones.
     """
     hidden = [f"- /world/cameras/{c}/video" for c in camera_names]
     controls = None if eye is None else rrb.EyeControls3D(
@@ -422,6 +425,8 @@ def trial_blueprint(camera_names: Sequence[str], *,
     plots = [rrb.TimeSeriesView(origin=f"plots/{name}", name=label)
              for name, (label, _, _) in SERIES.items()]
     cameras = [rrb.Spatial2DView(origin=f"world/cameras/{c}", name=c) for c in camera_names]
+    cameras += [rrb.Spatial2DView(origin=f"videos/{c}", name=f"{c} (not calibrated)")
+                for c in uncalibrated]
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
@@ -430,7 +435,7 @@ def trial_blueprint(camera_names: Sequence[str], *,
                 rrb.Grid(*plots, grid_columns=2),
                 row_shares=[3, 2]),
             rrb.Vertical(*cameras, rrb.TextDocumentView(origin="trial", name="trial"),
-                         row_shares=[2] * len(camera_names) + [1]),
+                         row_shares=[2] * len(cameras) + [1]),
             column_shares=[3, 2]),
         rrb.TimePanel(timeline="frame", state="collapsed"),
         collapse_panels=True)
@@ -492,6 +497,8 @@ def write_recording(path: str | Path, *, cameras: Sequence[Camera], config: Pipe
     cameras : calibrated cameras, in the calibration frame.
     config : the pipeline config (track placement, body, fps, frame offsets).
     videos : camera name -> MP4 (H.264 is stored as is; anything else is re-encoded).
+        A video of a camera not among ``cameras`` (left out of the calibration) is shown
+        on its own, at ``videos/<camera>``, without a pose or reprojections.
     result : the trial's ``detections``, ``poses`` and ``body`` tables.
     trial_name : shown as the recording's name.
     gap_length_m : gap length (``inf`` for a cliff; ``None``: unknown, near side only).
@@ -515,9 +522,7 @@ def write_recording(path: str | Path, *, cameras: Sequence[Camera], config: Pipe
     frames = body.frame.to_numpy(np.int64)
     if len(frames) and not np.array_equal(frames, np.arange(len(frames))):
         raise InputError("the body table must hold one row per trial frame 0, 1, 2, ...")
-    unknown = sorted(set(videos) - {c.name for c in cameras})
-    if unknown:
-        raise InputError(f"no calibrated camera for video(s) of {', '.join(unknown)}")
+    uncalibrated = sorted(set(videos) - {c.name for c in cameras})
     if template_head_path is None:
         template_head_path = _template_path(result, config)
     if template_head_path is not None:
@@ -549,6 +554,9 @@ def write_recording(path: str | Path, *, cameras: Sequence[Camera], config: Pipe
                 _log_video(rec, cam.name, Path(videos[cam.name]), config, len(frames), work)
             _log_detections(rec, cam.name, result.detections, config, frames)
             _log_reprojection(rec, cam, config, frames, R, com, head, valid)
+        for name in uncalibrated:
+            _log_video(rec, name, Path(videos[name]), config, len(frames), work,
+                       entity=f"videos/{name}")
         _log_body(rec, config, frames, R, com, head, valid)
         _log_tags(rec, result.poses, config, frames)
         if template_head_path is not None and len(template_head_path) >= 2:
@@ -566,7 +574,8 @@ def write_recording(path: str | Path, *, cameras: Sequence[Camera], config: Pipe
 
     top = max([camera_in_track(c, config)[1][2] for c in cameras] + [0.0])
     blueprint = trial_blueprint([c.name for c in cameras],
-                                eye=default_eye(config, gap_length_m, top))
+                                eye=default_eye(config, gap_length_m, top),
+                                uncalibrated=uncalibrated)
     return _save(path, blueprint, trial_name, log)
 
 
