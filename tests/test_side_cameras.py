@@ -233,3 +233,45 @@ def test_calibrate_each_names_the_cameras_it_leaves_out(top_only):
                                         for c in ("dorsal1", "lateral")})
     assert [c.camera.name for c in cals] == ["dorsal1"] and list(failed) == ["lateral"]
     assert "found 0 of the object's 25 tags" in failed["lateral"].message
+
+
+def test_a_side_camera_takes_its_calibration_from_digitised_points(top_only, tmp_path):
+    """The DLTdv route: the side camera's points (the grid's tag corners, "clicked" at
+    0.2 px) calibrate it into the same calibration.parquet as the grid images."""
+    from gaptrack.calibration.formats import write_image_points, write_object_points
+    from gaptrack.io.cameras import read_cameras
+    from gaptrack.synth.studio import grid_placement
+
+    preset = dataclasses.replace(ANIMAL, lateral_elevation_deg=SIDE_DEG)
+    obj = load_object(top_only / "calibration" / "object.toml")
+    placement = grid_placement(obj, preset)
+    true = {c.name: c for c in read_cameras(top_only / "truth" / "cameras.parquet")}["lateral"]
+    uv = true.project(placement.apply(obj.points))
+    uv += np.random.default_rng(3).normal(0.0, 0.2, uv.shape)
+    dltdv = np.column_stack([uv[:, 0] + 1, true.height - uv[:, 1]])[:, None]
+    write_object_points(top_only / "calibration" / "lateral_xyz.csv", obj.points)
+    write_image_points(top_only / "calibration" / "lateral_uv.csv", dltdv)
+    config = top_only / "points.toml"
+    config.write_text((top_only / "session.toml").read_text().replace("[track]", textwrap.dedent(
+        f"""\
+        [calibration.points.lateral]
+        object = "calibration/lateral_xyz.csv"
+        image = "calibration/lateral_uv.csv"
+        image_size = [{true.width}, {true.height}]
+
+        [track]""")))
+    out = tmp_path / "out"
+    (report,) = reconstruct_session(load_config(config), out, jobs=1, recording=False)
+    assert report.status != "error" and not any("left out" in w for w in report.warnings)
+    cal = pd.read_parquet(out / "calibration.parquet").set_index("camera")
+    assert list(cal.index) == ["dorsal1", "dorsal2", "lateral"]
+    assert list(cal.source) == ["images", "images", "points"]
+    assert cal.loc["lateral", "n_points"] == len(obj.points) and cal.loc["lateral", "rmse_px"] < 0.3
+    lateral = next(c for c in read_calibration(out / "calibration.parquet")
+                   if c.name == "lateral")
+    assert np.abs(lateral.project(obj.points) - true.project(placement.apply(obj.points))
+                  ).max() < 0.2
+    bad = top_only / "bad.toml"
+    bad.write_text(config.read_text().replace("image_size = [", "image_size = [0, "))
+    with pytest.raises(ConfigError, match="needs object and image"):
+        reconstruct_session(load_config(bad), tmp_path / "bad", jobs=1, recording=False)

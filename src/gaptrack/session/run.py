@@ -3,7 +3,9 @@
 The calibration comes from ``--calibration`` or is made from the config's
 ``[calibration]`` table (``object`` and an ``images`` pattern with ``{camera}``) into
 ``OUT/calibration.parquet``, cached by the digests of the images and the object file
-(``OUT/manifest.json``). Each trial's stages (:mod:`gaptrack.session.stages`) write to
+(``OUT/manifest.json``). A camera the grid cannot calibrate is left out (and reported)
+unless ``[calibration.points.<camera>]`` gives it digitised points (DLTdv layout), which
+calibrate it into the same table. Each trial's stages (:mod:`gaptrack.session.stages`) write to
 ``OUT/<trial>/``; a failing trial is reported and the others still run. The run appends
 to ``OUT/run.log`` and replaces the summaries ``OUT/session.parquet`` (one row per trial)
 and ``OUT/trials.parquet`` (the trial tables of the accepted and rejected trials).
@@ -24,7 +26,14 @@ from typing import Any
 import pandas as pd
 
 from gaptrack import __version__
-from gaptrack.calibration.calibrate import calibrate_each, read_mirrored, write_calibration
+from gaptrack.calibration.calibrate import (
+    CameraCalibration,
+    calibrate_each,
+    calibrate_points,
+    read_mirrored,
+    write_calibration,
+)
+from gaptrack.calibration.formats import read_calibration_points
 from gaptrack.calibration.objects import OBJECT_DIR, load_object
 from gaptrack.config import PipelineConfig
 from gaptrack.errors import ConfigError, GaptrackError, GeometryError, InputError
@@ -109,10 +118,14 @@ def session_calibration(config: PipelineConfig, out: Path, *, force: bool
         raise ConfigError("calibration.object and calibration.images are needed to calibrate",
                           path=config.path, hint="or pass --calibration calibration.parquet")
     base = config.path.parent
-    images = {c: base / str(spec["images"]).format(camera=c) for c in config.cameras}
+    points = _digitised(config)
+    images = {c: base / str(spec["images"]).format(camera=c) for c in config.cameras
+              if c not in points}
     obj = _object_file(base, str(spec["object"]))
     key = stage_key("calibration", {c: media_digest(p) for c, p in images.items()},
-                    file_digest(obj), CALIBRATION_TABLE.names)  # a new column: recalibrate
+                    file_digest(obj), CALIBRATION_TABLE.names,  # a new column: recalibrate
+                    {c: (file_digest(o), file_digest(i), size)
+                     for c, (o, i, size) in points.items()})
     manifest = Manifest.read(out)
     if not force and manifest.up_to_date("calibration", key):
         _log.info("calibration: cached (%s)", out / CALIBRATION)
@@ -121,12 +134,15 @@ def session_calibration(config: PipelineConfig, out: Path, *, force: bool
         return out / CALIBRATION, left_out
     start = time.perf_counter()
     manifest.record("calibration", PENDING, [CALIBRATION])
-    cals, failed = calibrate_each(load_object(obj), images)
+    cals, failed = calibrate_each(load_object(obj), images) if images else ([], {})
     left_out = {name: err.message.removeprefix(f"camera {name}: ")
                 for name, err in failed.items()}
-    if len(cals) < min(2, len(images)):
+    cals += [_points_calibration(camera, *files) for camera, files in points.items()]
+    order = {c: k for k, c in enumerate(config.cameras)}
+    cals.sort(key=lambda c: order[c.camera.name])
+    if len(cals) < min(2, len(config.cameras)):
         raise GeometryError(
-            f"{len(cals)} of {len(images)} cameras calibrated, 2 are needed for 3-D: "
+            f"{len(cals)} of {len(config.cameras)} cameras calibrated, 2 are needed for 3-D: "
             + "; ".join(f"{n}: {why}" for n, why in left_out.items()),
             hint="check that every camera's image shows the calibration object (side "
             "cameras: tags on tower sides, docs/calibration.md), or pass --calibration")
@@ -135,6 +151,50 @@ def session_calibration(config: PipelineConfig, out: Path, *, force: bool
                     [f"{n}{LEFT_OUT_SEPARATOR}{why}" for n, why in left_out.items()])
     _log.info("calibration: run, %d cameras, %.2f s", len(cals), time.perf_counter() - start)
     return out / CALIBRATION, left_out
+
+
+def _digitised(config: PipelineConfig) -> dict[str, tuple[Path, Path, tuple[int, int]]]:
+    """The ``[calibration.points.<camera>]`` tables: cameras calibrated from digitised
+    points (``object``: x,y,z in the grid's frame; ``image``: DLTdv's ``cam1_X,cam1_Y``;
+    ``image_size``: [width, height]) instead of the grid's image."""
+    table = config.calibration.get("points", {})
+    if not isinstance(table, Mapping):
+        raise ConfigError("calibration.points must be a table of cameras", path=config.path)
+    out = {}
+    for camera, entry in table.items():
+        where = f"calibration.points.{camera}"
+        if camera not in config.cameras:
+            raise ConfigError(f"{where}: {camera!r} is not one of the session's cameras "
+                              f"({', '.join(config.cameras)})", path=config.path)
+        size = entry.get("image_size") if isinstance(entry, Mapping) else None
+        if (not isinstance(entry, Mapping) or not all(
+                isinstance(entry.get(k), str) for k in ("object", "image"))
+                or not isinstance(size, list) or len(size) != 2
+                or not all(isinstance(v, int) and v > 0 for v in size)):
+            raise ConfigError(f"{where} needs object and image (CSV files) and image_size "
+                              "([width, height] in pixels)", path=config.path,
+                              hint='e.g. object = "calibration/lateral_xyz.csv", image = '
+                              '"calibration/lateral_uv.csv", image_size = [1280, 1024]')
+        base = config.path.parent
+        out[camera] = (base / entry["object"], base / entry["image"], (size[0], size[1]))
+    return out
+
+
+def _points_calibration(camera: str, object_csv: Path, image_csv: Path,
+                        size: tuple[int, int]) -> CameraCalibration:
+    """One camera calibrated from digitised points (DLTdv layout), distortion estimated."""
+    xyz, uv = read_calibration_points(object_csv, image_csv)
+    if uv.shape[1] != 1:
+        raise InputError(f"camera {camera}: the image points hold {uv.shape[1]} cameras; "
+                         "give one (cam1_X, cam1_Y)", path=image_csv)
+    (cal,) = calibrate_points(xyz, uv, names=[camera], image_sizes=[size],
+                              estimate_distortion=True)
+    if cal.mirrored:
+        raise GeometryError(f"camera {camera}: the digitised points give a mirrored "
+                            "(left-handed) frame, the grid's is right-handed", path=image_csv,
+                            hint="give the points in DLTdv's pixels (lower-left origin) and "
+                            "the object points in the grid's frame")
+    return cal
 
 
 def cluster_options(config: PipelineConfig) -> dict[str, Any]:
