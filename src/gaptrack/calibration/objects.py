@@ -8,7 +8,8 @@ corner, x and y along the stud rows, z up from the baseplate's top surface.
 A tag's ``face`` says where on its tower it sits (:data:`FACES`): ``top`` (the default)
 lies flat on the tower, centred, its front (tag-frame x) along object +x; a side face
 (``+x``, ``-x``, ``+y``, ``-y``) carries it upright, centred across the face and with its
-printed square (one white cell around the black one) reaching the tower's top edge, its
+printed square (one white cell around the black one) reaching the tower's top edge (or
+``level`` printed squares below it, for a second or third tag on a tall face), its
 tag-frame z along the face's outward normal and y up (object +z), so that seen from
 outside the tag reads upright (:func:`face_rotation`).
 """
@@ -61,9 +62,10 @@ def face_rotation(face: str) -> NDArray[np.float64]:
     return np.column_stack([np.cross(up, n), up, n])
 
 
-def _face_tag(tag_id: int, size: float, face: str, lo: NDArray, hi: NDArray
-              ) -> TagPlacement | str:
-    """The placement of a tag on a tower face, or why it does not fit."""
+def _face_tag(tag_id: int, size: float, face: str, lo: NDArray, hi: NDArray,
+              level: int = 0) -> TagPlacement | str:
+    """The placement of a tag on a tower face (a side tag ``level`` printed squares below
+    the top edge), or why it does not fit."""
     mid = (lo + hi) / 2
     if face == "top":
         if size > min(hi[0] - lo[0], hi[1] - lo[1]) + 1e-12:
@@ -72,12 +74,13 @@ def _face_tag(tag_id: int, size: float, face: str, lo: NDArray, hi: NDArray
     axis = 0 if face[1] == "x" else 1
     width = hi[1 - axis] - lo[1 - axis]
     printed = size * PRINTED_CELLS
-    if size > width + 1e-12 or printed > hi[2] + 1e-12:
+    if size > width + 1e-12 or (level + 1) * printed > hi[2] + 1e-12:
         return (f"larger than the tower's {face} face ({1e3 * width:g} mm wide, "
-                f"{1e3 * hi[2]:g} mm high; the printed tag is {1e3 * printed:g} mm)")
+                f"{1e3 * hi[2]:g} mm high; the printed tag is {1e3 * printed:g} mm"
+                + (f", at level {level}" if level else "") + ")")
     centre = mid.copy()
     centre[axis] = hi[axis] if face[0] == "+" else lo[axis]
-    centre[2] = hi[2] - printed / 2
+    centre[2] = hi[2] - (level + 0.5) * printed
     return TagPlacement(tag_id, size, face_rotation(face), centre)
 
 
@@ -204,25 +207,31 @@ def _lego_grid(data: dict, path: Path) -> CalibrationObject:
             raise ConfigError(f"{where[:-1]} does not fit on the baseplate", path=path)
         if height > 0:
             towers.append(Tower(lo, hi))
-        specs = []  # (where, id, size, face)
+        specs = []  # (where, id, size, face, level)
         if "tag_id" in tower:
             specs.append((where, int(_get(tower, "tag_id", path, int, where)),
                           float(_get(tower, "tag_size_mm", path, (int, float), where)),
-                          tower.get("face", "top")))
+                          tower.get("face", "top"), 0))
         for j, spec in enumerate(_get(tower, "tag", path, list, where) if "tag" in tower
                                  else []):
             at_tag = f"{where}tag[{j}]."
             if not isinstance(spec, dict):
                 raise ConfigError(f"{at_tag[:-1]} must be a table (id, size_mm, face)",
                                   path=path)
+            level = spec.get("level", 0)
+            if not isinstance(level, int) or isinstance(level, bool) or level < 0:
+                raise ConfigError(f"{at_tag}level must be a whole number from 0 (printed "
+                                  "squares below the tower's top edge)", path=path)
             specs.append((at_tag, int(_get(spec, "id", path, int, at_tag)),
                           float(_get(spec, "size_mm", path, (int, float), at_tag)),
-                          spec.get("face", "top")))
-        for at_tag, tag_id, size_mm, face in specs:
+                          spec.get("face", "top"), level))
+        for at_tag, tag_id, size_mm, face, level in specs:
             if face not in FACES:
                 raise ConfigError(f"{at_tag}face is {face!r}; faces: {', '.join(FACES)}",
                                   path=path)
-            placed = _face_tag(tag_id, size_mm / 1000, face, lo, hi)
+            if level and face == "top":
+                raise ConfigError(f"{at_tag}level is for side faces only", path=path)
+            placed = _face_tag(tag_id, size_mm / 1000, face, lo, hi, level)
             if isinstance(placed, str):
                 raise ConfigError(f"{at_tag}tag {tag_id} is {placed}", path=path)
             tags.append(placed)
