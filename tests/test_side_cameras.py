@@ -300,3 +300,29 @@ def test_a_side_camera_takes_its_calibration_from_digitised_points(top_only, tmp
     bad.write_text(config.read_text().replace("image_size = [", "image_size = [0, "))
     with pytest.raises(ConfigError, match="needs object and image"):
         reconstruct_session(load_config(bad), tmp_path / "bad", jobs=1, recording=False)
+
+
+def test_a_given_calibration_without_a_camera_leaves_it_out(top_only, tmp_path):
+    from gaptrack.calibration.calibrate import write_calibration
+    from gaptrack.geometry.camera import Camera
+
+    obj = load_object(top_only / "calibration" / "object.toml")
+    cals, _ = calibrate_each(obj, {c: top_only / "calibration" / f"{c}.png"
+                                   for c in ("dorsal1", "dorsal2")})
+    write_calibration(cals, tmp_path / "two.parquet")
+    (report,) = reconstruct_session(load_config(top_only / "session.toml"), tmp_path / "out",
+                                    calibration=tmp_path / "two.parquet", jobs=1,
+                                    recording=False)
+    assert report.status != "error"
+    assert ("camera lateral left out of the 3-D (not calibrated: not in the calibration); "
+            "its video is in the recording") in report.warnings
+    renamed = [dataclasses.replace(c, camera=Camera(f"cam{k}", c.camera.K, c.camera.dist,
+                                                    c.camera.R, c.camera.t, c.camera.width,
+                                                    c.camera.height))
+               for k, c in enumerate(cals)]
+    write_calibration(renamed, tmp_path / "other.parquet")
+    (report,) = reconstruct_session(load_config(top_only / "session.toml"), tmp_path / "other",
+                                    calibration=tmp_path / "other.parquet", jobs=1,
+                                    recording=False)
+    assert report.status == "error"
+    assert "none of the cameras dorsal1, dorsal2, lateral is in the calibration" in report.reason

@@ -311,3 +311,17 @@ def test_viewer_command_and_finding_recordings(tmp_path):
     assert find_recordings(tmp_path / "t1") == [tmp_path / "t1" / "recording.rrd"]
     with pytest.raises(InputError):
         find_recordings(tmp_path / "t3")
+
+
+def test_a_camera_left_out_of_the_calibration_keeps_its_video(trial, tmp_path):
+    """Side cameras (issue 19): the video of a camera without a calibration goes into the
+    recording on its own (``videos/<camera>``), without a pinhole or reprojections."""
+    kept = [c for c in trial["cameras"] if c.name != "lateral"]
+    path = write_recording(tmp_path / "left-out.rrd", cameras=kept, config=trial["cfg"],
+                           videos=trial["videos"], result=trial["result"],
+                           trial_name="left-out", gap_length_m=0.04)
+    temporal, static = _chunks(path)
+    assert temporal["/videos/lateral"]["frame"].to_pylist() == list(range(N_FRAMES))
+    assert "/videos/lateral" in static
+    assert not any(k.startswith("/world/cameras/lateral") for k in [*temporal, *static])
+    assert "/world/cameras/dorsal1/video" in static

@@ -273,6 +273,11 @@ class _TrialRun:
         calibrated = {c.name for c in cameras}
         why = dict(task.left_out)
         uncalibrated = {c: v for c, v in videos.items() if c not in calibrated}
+        if len(uncalibrated) == len(videos):
+            raise InputError(f"none of the cameras {', '.join(videos)} is in the calibration "
+                             f"(calibrated: {', '.join(sorted(calibrated))})",
+                             path=task.calibration,
+                             hint="use the calibration made for these cameras")
         warnings += [f"camera {c} left out of the 3-D (not calibrated: "
                      f"{why.get(c, 'not in the calibration')}); its video is in the recording"
                      for c in uncalibrated]
