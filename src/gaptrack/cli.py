@@ -230,6 +230,9 @@ def simulate(
     media: Annotated[str, typer.Option(
         "--format", help="Trial media: mp4 (H.264), png-sequence (8-bit frames) or "
                          "png12-sequence (16-bit PNG of 12-bit values).")] = "mp4",
+    lateral_elevation: Annotated[float | None, typer.Option(
+        help="Degrees above the surface of the lateral camera (default about 30; 10-15: a "
+             "side camera that sees the grid's tower tops edge-on).")] = None,
     force: Annotated[bool, typer.Option("--force", help="Overwrite an existing session.")] = False,
 ) -> None:
     """Render a synthetic session: calibration images, trial videos, truth and a config.
@@ -244,6 +247,12 @@ def simulate(
     from gaptrack.synth.trial import TrialSpec
 
     studio = get_preset(preset)
+    if lateral_elevation is not None:
+        from dataclasses import replace
+
+        if not 0 < lateral_elevation < 90:
+            raise typer.BadParameter("--lateral-elevation must lie between 0 and 90 degrees")
+        studio = replace(studio, lateral_elevation_deg=lateral_elevation)
     b = studio.body.length_m
     gaps = list(gap_length_bl or ([] if cliff else [0.8])) + ([float("inf")] if cliff else [])
     speed = studio.speed_m_s if speed_m_s is None else speed_m_s
