@@ -140,13 +140,20 @@ def _pair(table: dict, key: str, path: Path, where: str) -> tuple[float, float]:
     return float(value[0]), float(value[1])
 
 
+def object_file(source: str | Path) -> Path:
+    """The file of a calibration object: ``source`` itself, or the shipped definition of
+    that name in the repository's ``calibration/`` folder."""
+    path = Path(source)
+    if not path.exists() and not path.suffix and (OBJECT_DIR / f"{path.name}.toml").exists():
+        return OBJECT_DIR / f"{path.name}.toml"
+    return path
+
+
 def load_object(source: str | Path) -> CalibrationObject:
     """Load a calibration object: a Lego grid ``.toml``, a point list ``.csv``, or the name
     of a definition in the repository's ``calibration/`` folder (e.g. ``lego-grid-animal``).
     """
-    path = Path(source)
-    if not path.exists() and not path.suffix and (OBJECT_DIR / f"{source}.toml").exists():
-        path = OBJECT_DIR / f"{source}.toml"
+    path = object_file(source)
     if not path.is_file():
         raise InputError("no such calibration object", path=path,
                          hint=f"give a .toml or .csv file, or a name from {OBJECT_DIR}")

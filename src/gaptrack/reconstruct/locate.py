@@ -385,9 +385,8 @@ def session_cameras(config: PipelineConfig, calibration: Path | None
         read_calibration,
         read_mirrored,
     )
-    from gaptrack.calibration.objects import load_object
+    from gaptrack.calibration.objects import load_object, object_file
     from gaptrack.errors import ConfigError
-    from gaptrack.session.run import _object_file
 
     if calibration is not None:
         cameras = read_calibration(calibration)
@@ -398,7 +397,7 @@ def session_cameras(config: PipelineConfig, calibration: Path | None
                           path=config.path, hint="or pass --calibration calibration.parquet")
     base = config.path.parent
     images = {c: base / str(spec["images"]).format(camera=c) for c in config.cameras}
-    cals = calibrate_images(load_object(_object_file(base, str(spec["object"]))), images)
+    cals = calibrate_images(load_object(object_file(base / str(spec["object"]))), images)
     return {c.camera.name: c.camera for c in cals}, any(c.mirrored for c in cals)
 
 

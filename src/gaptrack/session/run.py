@@ -34,7 +34,7 @@ from gaptrack.calibration.calibrate import (
     write_calibration,
 )
 from gaptrack.calibration.formats import read_calibration_points
-from gaptrack.calibration.objects import OBJECT_DIR, load_object
+from gaptrack.calibration.objects import load_object, object_file
 from gaptrack.config import PipelineConfig
 from gaptrack.errors import ConfigError, GaptrackError, GeometryError, InputError
 from gaptrack.io.atomic import check_writable, folder_lock, remove_partials
@@ -87,14 +87,6 @@ def _run_log(path: Path) -> Iterator[logging.Logger]:
         handler.close()
 
 
-def _object_file(base: Path, name: str) -> Path:
-    """The calibration object's file, resolved as :func:`load_object` does."""
-    path = base / name
-    if not path.exists() and not path.suffix and (OBJECT_DIR / f"{name}.toml").exists():
-        return OBJECT_DIR / f"{name}.toml"
-    return path
-
-
 def session_calibration(config: PipelineConfig, out: Path, *, force: bool
                         ) -> tuple[Path, dict[str, str]]:
     """Calibrate from the config's ``[calibration]`` images into ``out/calibration.parquet``.
@@ -121,7 +113,7 @@ def session_calibration(config: PipelineConfig, out: Path, *, force: bool
     points = _digitised(config)
     images = {c: base / str(spec["images"]).format(camera=c) for c in config.cameras
               if c not in points}
-    obj = _object_file(base, str(spec["object"]))
+    obj = object_file(base / str(spec["object"]))
     key = stage_key("calibration", {c: media_digest(p) for c, p in images.items()},
                     file_digest(obj), CALIBRATION_TABLE.names,  # a new column: recalibrate
                     {c: (file_digest(o), file_digest(i), size)
