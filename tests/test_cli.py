@@ -95,3 +95,15 @@ def test_tags_print_writes_sheet(tmp_path):
 def test_debug_shows_traceback():
     result = runner.invoke(app, ["--debug", "tags", "list", "--list", "nope"])
     assert result.exit_code != 0 and result.exception is not None
+
+
+@pytest.mark.parametrize(("command", "text"), [
+    (["track", "locate"], "[[track.markers]]"),
+    (["track", "locate"], "[track] table"),
+    (["reconstruct"], "gaptrack[cluster]"),
+])
+def test_help_keeps_config_table_names(command, text):
+    """Rich markup would swallow ``[track]`` and the like in option help."""
+    result = runner.invoke(app, [*command, "--help"], terminal_width=200)
+    assert result.exit_code == 0
+    assert text in " ".join(result.output.replace("│", " ").split())

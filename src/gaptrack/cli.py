@@ -462,8 +462,8 @@ def reconstruct(
     scheduler: Annotated[
         str | None,
         typer.Option(help="Session on Dask: a scheduler address (tcp://host:8786), or slurm / "
-                          "pbs for a dask-jobqueue cluster of --jobs workers ([cluster] table "
-                          "of the config). Needs gaptrack[cluster]."),
+                          "pbs for a dask-jobqueue cluster of --jobs workers (\\[cluster] table "
+                          "of the config). Needs gaptrack\\[cluster]."),
     ] = None,
     gap_length_m: Annotated[
         float | None,
@@ -604,7 +604,7 @@ app.add_typer(track_app, name="track")
 @reports_errors
 def track_locate(
     config: Annotated[
-        Path | None, typer.Option(help="Session config with [[track.markers]] (markers).")
+        Path | None, typer.Option(help="Session config with \\[\\[track.markers]] (markers).")
     ] = None,
     trial: Annotated[
         str | None, typer.Option(help="Find the markers in this trial's first frames.")
@@ -622,7 +622,7 @@ def track_locate(
         typer.Option(help="calibration.parquet (default: calibrate from the config's images)."),
     ] = None,
     output: Annotated[
-        Path | None, typer.Option("-o", "--output", help="Write the [track] table (TOML).")
+        Path | None, typer.Option("-o", "--output", help="Write the \\[track] table (TOML).")
     ] = None,
     level_tolerance_mm: Annotated[
         float, typer.Option(help="Warn when the surfaces' heights differ by more.")] = 1.0,
