@@ -750,15 +750,18 @@ def summarize(
     output: Annotated[Path, typer.Option("-o", "--output", help="Report folder.")],
     config: Annotated[Path, typer.Option(help="Config with the body (for body lengths).")],
     force: Annotated[bool, typer.Option("--force", help="Overwrite the report.")] = False,
+    overrides: Annotated[Path | None, typer.Option(
+        help="CSV trial,outcome,rejected,reason of manual decisions, applied first.")] = None,
 ) -> None:
-    """Traversal probability per gap with template prediction, regression, figures."""
+    """Traversal probability per gap with template prediction, regression, ANOVAs, figures."""
     from gaptrack.config import load_config
     from gaptrack.stats.report import summarize as run
 
     cfg = load_config(config)
     result = run(outputs, output, body_length_m=cfg.body.template.length_m, force=force,
-                 config=cfg)
-    typer.echo(f"{result['accepted']} of {result['trials']} trials accepted; "
+                 config=cfg, overrides=overrides)
+    typer.echo(f"{result['accepted']} of {result['trials']} trials accepted "
+               f"({result['overrides']} overridden); {result['tests_run']} tests run; "
                f"regression: {result['regression']}; report in {output}")
 
 

@@ -1,5 +1,7 @@
 """Session statistics, figures and exported tables (paper section 2.6)."""
 
+from gaptrack.stats.comparisons import TestResult, paper_comparisons
+from gaptrack.stats.overrides import apply_overrides, read_overrides
 from gaptrack.stats.summary import (
     load_session,
     logistic_regression,
@@ -7,4 +9,5 @@ from gaptrack.stats.summary import (
     wilson_interval,
 )
 
-__all__ = ["load_session", "logistic_regression", "traversal_by_gap", "wilson_interval"]
+__all__ = ["TestResult", "apply_overrides", "load_session", "logistic_regression",
+           "paper_comparisons", "read_overrides", "traversal_by_gap", "wilson_interval"]

@@ -11,25 +11,56 @@ import pandas as pd
 from gaptrack.errors import ConfigError
 from gaptrack.io.atomic import check_writable, write_atomic
 from gaptrack.stats import figures
+from gaptrack.stats.comparisons import TUKEY, TestResult, paper_comparisons, results_table
+from gaptrack.stats.overrides import apply_overrides, read_overrides
 from gaptrack.stats.summary import load_session, logistic_regression, traversal_by_gap
 
 EXPORT_FORMATS = ("csv", "parquet", "xlsx")
 
 
+def _comparison_lines(results: list[TestResult], notes: list[str]) -> list[str]:
+    """The report's section on the ANOVAs, post hoc tests and t-tests."""
+    lines = ["## Comparisons (paper section 2.6)", "",
+             "Repeated-measures ANOVA (statsmodels AnovaRM, individual as subject) on "
+             "individual means per condition with several individuals, one-way ANOVA "
+             "(scipy f_oneway) on the trials with one; Tukey's HSD (statsmodels "
+             "pairwise_tukeyhsd) on the same values where P < 0.05; Student's t-test "
+             "(scipy ttest_ind, equal variances) for two groups. Groups: mean +- s.d. of "
+             "individual means (one individual: of its trials), N individuals, n trials. "
+             "An individual without trials in every condition is left out of that "
+             "repeated-measures ANOVA (named in its line). Across gap lengths includes "
+             "the cliff; traversed vs fell is per finite gap.", ""]
+    for r in results:
+        lines.append(f"- {r.text()}")
+        if len(r.posthoc):
+            lines += ["", f"  {TUKEY} post hoc (on the values of the {r.test}):", "",
+                      *("  " + row for row in r.posthoc.round(4).to_markdown(
+                          index=False).splitlines()), ""]
+    return lines + [f"- {note}" for note in notes] + [""]
+
+
 def summarize(outputs: Sequence[str | Path], report: str | Path, *, body_length_m: float,
-              force: bool = False, config=None) -> dict:
-    """Write per-gap probabilities, the regression, all trial rows and the figures; with a
-    ``config`` also a session recording (every head path coloured by outcome)."""
+              force: bool = False, config=None, overrides: str | Path | None = None) -> dict:
+    """Write per-gap probabilities, the regression, the comparisons of section 2.6, all
+    trial rows and the figures; with a ``config`` also a session recording (every head
+    path coloured by outcome). ``overrides`` (a CSV, :mod:`gaptrack.stats.overrides`) is
+    applied before any statistic and listed in the report."""
     report = Path(report)
     trials, kinematics = load_session(outputs)
-    files = {name: report / name for name in ("by_gap.csv", "regression.csv", "trials.csv",
-                                              "summary.md")}
+    manual = [] if overrides is None else read_overrides(overrides)
+    if overrides is not None:
+        trials = apply_overrides(trials, manual, overrides)
+    files = {name: report / name for name in ("by_gap.csv", "regression.csv",
+                                              "comparisons.csv", "trials.csv", "summary.md")}
     for path in files.values():
         check_writable(path, force=force)
     by_gap = traversal_by_gap(trials, body_length_m)
     regression, note = logistic_regression(trials)
+    results, notes = paper_comparisons(trials)
     write_atomic(files["by_gap.csv"], lambda p: by_gap.to_csv(p, index=False))
     write_atomic(files["regression.csv"], lambda p: regression.to_csv(p, index=False))
+    write_atomic(files["comparisons.csv"],
+                 lambda p: results_table(results).to_csv(p, index=False))
     write_atomic(files["trials.csv"], lambda p: trials.to_csv(p, index=False))
     made = [*files.values()]
     if len(by_gap):
@@ -38,12 +69,16 @@ def summarize(outputs: Sequence[str | Path], report: str | Path, *, body_length_
     made += figures.profile_figure(trials, kinematics, body_length_m, report / "profiles")
     ok = trials[trials.status == "ok"]
     lines = [f"# Session summary ({len(trials)} trials, {len(ok)} accepted)", "",
+             "## Manual overrides", "",
+             *([f"- {o.text()}" for o in manual] or ["(none)" if overrides is None else
+                                                     f"(none in {overrides})"]), "",
              "## Rejected", "", *(f"- {r.trial}: {r.reason}"
                                   for r in trials[trials.status != "ok"].itertuples()), "",
              "## Traversal probability by gap (95 % Wilson interval on pooled trials)", "",
              by_gap.round(3).to_markdown(index=False) if len(by_gap) else "(no finite gaps)",
              "", "## Logistic regression", "", note, "",
-             regression.round(4).to_markdown(index=False) if len(regression) else ""]
+             regression.round(4).to_markdown(index=False) if len(regression) else "", "",
+             *_comparison_lines(results, notes)]
     write_atomic(files["summary.md"], lambda p: p.write_text("\n".join(lines) + "\n"))
     if config is not None:
         from gaptrack.io.tables import BODY, read_table
@@ -59,7 +94,8 @@ def summarize(outputs: Sequence[str | Path], report: str | Path, *, body_length_
         if runs:
             made.append(write_session_recording(report / "session.rrd", runs, config))
     return {"trials": len(trials), "accepted": len(ok), "files": [str(f) for f in made],
-            "regression": note}
+            "regression": note, "overrides": len(manual),
+            "tests_run": sum(r.ran for r in results)}
 
 
 def export(outputs: Sequence[str | Path], folder: str | Path, *, fmt: str = "csv",
