@@ -1,6 +1,6 @@
 """Session statistics, figures and exported tables (paper section 2.6)."""
 
-from gaptrack.stats.comparisons import TestResult, paper_comparisons
+from gaptrack.stats.comparisons import Comparison, paper_comparisons
 from gaptrack.stats.overrides import apply_overrides, read_overrides
 from gaptrack.stats.summary import (
     load_session,
@@ -9,5 +9,5 @@ from gaptrack.stats.summary import (
     wilson_interval,
 )
 
-__all__ = ["TestResult", "apply_overrides", "load_session", "logistic_regression",
+__all__ = ["Comparison", "apply_overrides", "load_session", "logistic_regression",
            "paper_comparisons", "read_overrides", "traversal_by_gap", "wilson_interval"]

@@ -51,7 +51,7 @@ class GroupSummary:
 
 
 @dataclass(frozen=True)
-class TestResult:
+class Comparison:
     """One test of one metric between the conditions of one factor.
 
     ``df`` is (numerator, denominator) for an F test and (df, nan) for a t-test.
@@ -128,7 +128,7 @@ def _tukey(values: pd.Series, labels: pd.Series) -> pd.DataFrame:
                          "reject": res.reject})
 
 
-def rm_anova(trials: pd.DataFrame, metric: str, factor: str, comparison: str) -> TestResult:
+def rm_anova(trials: pd.DataFrame, metric: str, factor: str, comparison: str) -> Comparison:
     """Repeated-measures ANOVA of ``metric`` over ``factor``, individual as subject."""
     from statsmodels.stats.anova import AnovaRM
 
@@ -140,19 +140,19 @@ def rm_anova(trials: pd.DataFrame, metric: str, factor: str, comparison: str) ->
     if n_lev < 2 or n_sub < 2:
         why = (f"{n_sub} individual(s) with every one of {data[factor].nunique()} "
                "condition(s); needs 2 individuals in 2 conditions")
-        return TestResult(comparison, metric, RM_ANOVA, False, groups=groups,
+        return Comparison(comparison, metric, RM_ANOVA, False, groups=groups,
                           n=len(data), note="; ".join(filter(None, [why, left])))
     row = AnovaRM(cells, depvar=metric, subject="individual", within=[factor]).fit() \
         .anova_table.loc[factor]
     p = float(row["Pr > F"])
     posthoc = _tukey(cells[metric], cells[factor]) if p < ALPHA else pd.DataFrame()
-    return TestResult(comparison, metric, RM_ANOVA, True, float(row["F Value"]),
+    return Comparison(comparison, metric, RM_ANOVA, True, float(row["F Value"]),
                       (float(row["Num DF"]), float(row["Den DF"])), p, len(data), groups,
                       "; ".join(filter(None, [f"N = {n_sub} individuals", left])), posthoc)
 
 
 def one_way_anova(trials: pd.DataFrame, metric: str, factor: str, comparison: str
-                  ) -> TestResult:
+                  ) -> Comparison:
     """One-way ANOVA of ``metric`` over ``factor`` on the trials (one individual)."""
     from scipy.stats import f_oneway
 
@@ -161,36 +161,36 @@ def one_way_anova(trials: pd.DataFrame, metric: str, factor: str, comparison: st
     samples = [g[metric].to_numpy(float) for _, g in data.groupby(factor, sort=True)]
     k, n = len(samples), len(data)
     if k < 2 or n <= k:
-        return TestResult(comparison, metric, ANOVA, False, groups=groups, n=n,
+        return Comparison(comparison, metric, ANOVA, False, groups=groups, n=n,
                           note=f"{n} trial(s) in {k} condition(s); needs 2 conditions and "
                                "more trials than conditions")
     res = f_oneway(*samples)
     p = float(res.pvalue)
     posthoc = _tukey(data[metric], data[factor]) if p < ALPHA else pd.DataFrame()
-    return TestResult(comparison, metric, ANOVA, True, float(res.statistic),
+    return Comparison(comparison, metric, ANOVA, True, float(res.statistic),
                       (float(k - 1), float(n - k)), p, n, groups, "", posthoc)
 
 
-def anova(trials: pd.DataFrame, metric: str, factor: str, comparison: str) -> TestResult:
+def anova(trials: pd.DataFrame, metric: str, factor: str, comparison: str) -> Comparison:
     """Repeated-measures ANOVA with several individuals, one-way ANOVA with one."""
     if trials.individual.nunique() > 1:
         return rm_anova(trials, metric, factor, comparison)
     return one_way_anova(trials, metric, factor, comparison)
 
 
-def t_test(trials: pd.DataFrame, metric: str, group: str, comparison: str) -> TestResult:
+def t_test(trials: pd.DataFrame, metric: str, group: str, comparison: str) -> Comparison:
     """Student's t-test (equal variances) of ``metric`` between the two values of ``group``."""
     from scipy.stats import ttest_ind
 
     data = trials.dropna(subset=[metric, group])
     groups = group_summaries(data, metric, group)
     samples = [g[metric].to_numpy(float) for _, g in data.groupby(group, sort=True)]
-    if len(samples) != 2 or min(map(len, samples)) < 1 or len(data) < 3:
-        return TestResult(comparison, metric, T_TEST, False, groups=groups, n=len(data),
+    if len(samples) != 2 or len(data) < 3:
+        return Comparison(comparison, metric, T_TEST, False, groups=groups, n=len(data),
                           note=f"{len(samples)} group(s) of {[len(s) for s in samples]} "
                                "trials; needs two groups and 3 trials")
     res = ttest_ind(*samples, equal_var=True)
-    return TestResult(comparison, metric, T_TEST, True, float(res.statistic),
+    return Comparison(comparison, metric, T_TEST, True, float(res.statistic),
                       (float(len(data) - 2), float("nan")), float(res.pvalue), len(data),
                       groups)
 
@@ -200,7 +200,7 @@ def gap_label(gap_length_m: float) -> str:
     return "cliff" if np.isinf(gap_length_m) else f"L = {gap_length_m:g} m"
 
 
-def paper_comparisons(trials: pd.DataFrame) -> tuple[list[TestResult], list[str]]:
+def paper_comparisons(trials: pd.DataFrame) -> tuple[list[Comparison], list[str]]:
     """The section 2.6 / 3 comparisons on the accepted trials with an outcome.
 
     Per finite gap, traversed vs fell; across gaps; and tail on vs off (a ``tail`` or
@@ -227,7 +227,7 @@ def paper_comparisons(trials: pd.DataFrame) -> tuple[list[TestResult], list[str]
     return results, notes
 
 
-def results_table(results: list[TestResult]) -> pd.DataFrame:
+def results_table(results: list[Comparison]) -> pd.DataFrame:
     """One row per test (for ``comparisons.csv``)."""
     return pd.DataFrame([{"comparison": r.comparison, "metric": r.metric, "test": r.test,
                           "ran": r.ran, "statistic": r.statistic, "df_num": r.df[0],

@@ -11,14 +11,14 @@ import pandas as pd
 from gaptrack.errors import ConfigError
 from gaptrack.io.atomic import check_writable, write_atomic
 from gaptrack.stats import figures
-from gaptrack.stats.comparisons import TUKEY, TestResult, paper_comparisons, results_table
+from gaptrack.stats.comparisons import TUKEY, Comparison, paper_comparisons, results_table
 from gaptrack.stats.overrides import apply_overrides, read_overrides
 from gaptrack.stats.summary import load_session, logistic_regression, traversal_by_gap
 
 EXPORT_FORMATS = ("csv", "parquet", "xlsx")
 
 
-def _comparison_lines(results: list[TestResult], notes: list[str]) -> list[str]:
+def _comparison_lines(results: list[Comparison], notes: list[str]) -> list[str]:
     """The report's section on the ANOVAs, post hoc tests and t-tests."""
     lines = ["## Comparisons (paper section 2.6)", "",
              "Repeated-measures ANOVA (statsmodels AnovaRM, individual as subject) on "
