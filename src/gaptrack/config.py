@@ -28,6 +28,15 @@
     [body]                  # see gaptrack.body.model
     ...
 
+    [individuals.A1]        # optional: one body per individual, overriding [body]
+    length_m = 0.047                  # any [body] key: length_m, mass_kg, hip_height_m,
+    head_m = [0.0235, 0.0, 0.0]       # head_m, shape, ...; [body] holds the defaults
+    [[individuals.A1.tags]]           # the individual's tags (replace those of [body])
+    id = 12
+    size_m = 0.016
+    position_m = [0.002, 0.0, 0.004]  # tag-to-CoM pose of this individual's tag
+    rotation_deg = [3.0, 0.0, 0.0]
+
     [[trial]]               # optional: trials of a session, one table each
     name = "t01"
     folder = "trials/t01"             # relative to this file
@@ -45,6 +54,16 @@ the pattern matches), ``gap_length_m`` (a number or ``inf``; an empty cell takes
 ``[trials]`` default) and optionally ``individual``; other columns are ignored. Trial names
 must be unique across ``[[trial]]`` and the folders.
 
+With ``[individuals.<name>]`` tables, each trial is reconstructed with its individual's
+body: the one its ``individual`` names (``[[trial]]`` or the trials table), else the one
+whose tags the trial's detections show (:func:`gaptrack.reconstruct.run.identify_individual`;
+tags of no individual or of several make that trial fail with the reason, never a
+default). An individual's table takes every key of ``[body]`` it does not give; its
+``[[individuals.<name>.tags]]`` replace the default tags, and a shape key replaces the
+default shape (``box_m`` a default ``shape_points``; ``width_m``/``height_m`` a default box
+or point cloud). No two individuals may carry the same tag ID. Without individuals
+``[body]`` is the one body of every trial and ``individual`` only a label.
+
 ``session.min_tag_side_px`` is the smallest side, in pixels, a tag shows in any camera.
 Smaller quads are not searched for; from 24 px the full-frame search runs on a
 half-resolution image (from 48 px a quarter), which makes it several times faster. Set it
@@ -52,7 +71,8 @@ to about half the smallest side your tags show: a tag seen at a steep angle look
 narrower.
 
 Errors read ``file:line: message`` and name the key (a key that is absent: the line of its
-table). A malformed per-trial value (gap length, individual, in ``[[trial]]`` or the CSV)
+table). A malformed per-trial value (gap length, individual, in ``[[trial]]`` or the CSV;
+an individual that is not one of ``[individuals]``)
 does not stop loading: it is kept in that trial's :attr:`TrialEntry.problem` so that a
 session run reports it for that trial only and runs the others.
 """
@@ -149,7 +169,12 @@ class TrialEntry:
 
 @dataclass(frozen=True)
 class PipelineConfig:
-    """A parsed pipeline config (see the module docstring)."""
+    """A parsed pipeline config (see the module docstring).
+
+    ``individuals`` maps each individual's name to its body (``[individuals.<name>]``);
+    ``body`` is then the first individual's (for commands that take one body), and a
+    session reconstructs each trial with :meth:`for_individual`.
+    """
 
     path: Path
     fps: float
@@ -163,9 +188,32 @@ class PipelineConfig:
     calibration: Mapping = field(default_factory=dict)
     classify: Mapping = field(default_factory=dict)
     track_markers: tuple[TrackMarker, ...] = ()
+    individuals: Mapping[str, RigidBody] = field(default_factory=dict)
 
     def offset(self, camera: str) -> int:
         return self.frame_offsets.get(camera, 0)
+
+    @property
+    def tag_ids(self) -> list[int]:
+        """Every body tag ID of the config (the body's and every individual's), sorted."""
+        ids = set(self.body.tag_ids)
+        for body in self.individuals.values():
+            ids.update(body.tag_ids)
+        return sorted(ids)
+
+    def for_individual(self, name: str) -> PipelineConfig:
+        """This config with the body of the individual ``name``.
+
+        Raises
+        ------
+        ConfigError
+            If the config defines no individual of that name.
+        """
+        if name not in self.individuals:
+            raise ConfigError(f"individual {name!r} is not one of [individuals] "
+                              f"({', '.join(self.individuals) or 'none defined'})",
+                              path=self.path, hint="name one of them, or add its body")
+        return replace(self, body=self.individuals[name])
 
     def for_calibration(self, mirrored: bool) -> PipelineConfig:
         """This config for a calibration whose object frame is ``mirrored`` (or not): the
@@ -343,7 +391,11 @@ def _parse(data: Mapping, src: _Source) -> PipelineConfig:
     origin, yaw = _placement(track, src)
     placement = TrackPlacement(origin, yaw, _number(track, "width_m", "track.", src, 0.30),
                                _number(track, "gap_depth_m", "track.", src, float("nan")))
-    body = load_body(_table(data, "body", src), path=src.path)
+    individuals_spec = _table(data, "individuals", src, required=False)
+    defaults = _table(data, "body", src, required=not individuals_spec)
+    individuals = _individuals(individuals_spec, defaults, src)
+    body = (next(iter(individuals.values())) if individuals
+            else load_body(defaults, path=src.path))
     classify = _table(data, "classify", src, required=False)
     options = {f.name for f in fields(ClassifyOptions)}
     for key, value in classify.items():
@@ -354,6 +406,8 @@ def _parse(data: Mapping, src: _Source) -> PipelineConfig:
             raise src.error(f"classify.{key} must be a number (got {value!r})",
                             f"classify.{key}")
     trials = _trials(data, src)
+    if individuals:
+        trials = tuple(_check_individual(t, individuals, src) for t in trials)
     if not math.isfinite(placement.gap_depth_m) and any(
             math.isfinite(t.gap_length_m) for t in trials):
         raise src.error("track.gap_depth_m is missing: trials with a gap length need the "
@@ -362,7 +416,52 @@ def _parse(data: Mapping, src: _Source) -> PipelineConfig:
     return PipelineConfig(src.path, fps, tuple(cameras), placement, body, dict(offsets),
                           codebook, min_side, trials,
                           _table(data, "calibration", src, required=False), classify,
-                          _markers(track, src))
+                          _markers(track, src), individuals)
+
+
+def _individuals(spec: Mapping, defaults: Mapping, src: _Source) -> dict[str, RigidBody]:
+    """The bodies of ``[individuals.<name>]``, each its table over the ``[body]`` defaults.
+
+    Raises
+    ------
+    ConfigError
+        For a malformed body, or a tag ID on two individuals (naming both and the ID).
+    """
+    bodies: dict[str, RigidBody] = {}
+    owner: dict[int, str] = {}
+    for name, own in spec.items():
+        where = f"individuals.{name}"
+        if not isinstance(own, dict):
+            raise src.error(f"{where} must be a table ([{where}])", where)
+        if "name" in own:
+            raise src.error(f"{where}.name: an individual is named by its table's key",
+                            f"{where}.name", hint=f"drop the key; [{where}] names {name!r}")
+        merged = {k: v for k, v in defaults.items() if k != "name"}
+        if "width_m" in own or "height_m" in own:
+            merged.pop("box_m", None)
+            merged.pop("shape_points", None)
+        if "box_m" in own:
+            merged.pop("shape_points", None)
+        body = load_body({**merged, **own, "name": name}, path=src.path, prefix=where)
+        for tag_id in body.tag_ids:
+            if tag_id in owner:
+                raise src.error(f"tag {tag_id} is on individuals {owner[tag_id]!r} and "
+                                f"{name!r}", f"{where}.tags",
+                                hint="give every individual its own tag IDs (the session "
+                                "tells trials apart by them)")
+            owner[tag_id] = name
+        bodies[str(name)] = body
+    return bodies
+
+
+def _check_individual(trial: TrialEntry, individuals: Mapping[str, RigidBody],
+                      src: _Source) -> TrialEntry:
+    """``trial``, with a problem if it names an individual that has no body."""
+    if not trial.individual or trial.individual in individuals:
+        return trial
+    problem = (f"{src.path}: trial {trial.name}: individual {trial.individual!r} is not one "
+               f"of [individuals] ({', '.join(individuals)})")
+    return replace(trial, problem="; ".join(p for p in (trial.problem, problem) if p))
 
 
 def _origin_yaw(track: Mapping, src: _Source, prefix: str = "track."

@@ -26,6 +26,10 @@ In a pipeline TOML (``[body]`` table)::
     size_m = 0.016
     position_m = [0.0, 0.0, 0.004]    # tag centre in the body frame
     rotation_deg = [0.0, 0.0, 0.0]    # yaw, pitch, roll of the tag in the body frame
+
+Other keys are rejected (:data:`BODY_KEYS`, :data:`TAG_KEYS`). A session config may add
+one body per individual (``[individuals.<name>]``, :mod:`gaptrack.config`): its table
+overrides these keys of ``[body]``, which then holds the shared defaults.
 """
 
 from __future__ import annotations
@@ -42,6 +46,12 @@ from gaptrack.errors import ConfigError, InputError
 from gaptrack.geometry.rotations import euler_to_matrix
 from gaptrack.tags.placement import TagPlacement
 from gaptrack.template.model import TemplateBody
+
+BODY_KEYS = ("name", "length_m", "mass_kg", "hip_height_m", "inertia_kg_m2", "head_m",
+             "width_m", "height_m", "box_m", "shape_points", "tags")
+"""Keys of a ``[body]`` table."""
+TAG_KEYS = ("id", "size_m", "position_m", "rotation_deg")
+"""Keys of a ``[[body.tags]]`` entry."""
 
 
 @dataclass(frozen=True)
@@ -119,13 +129,27 @@ def _number(table: Mapping, key: str, where: str, path) -> float:
     return float(value)
 
 
+def _check_keys(table: Mapping, allowed: tuple[str, ...], where: str, path) -> None:
+    unknown = sorted(set(table) - set(allowed))
+    if unknown:
+        raise ConfigError(f"unknown key {where}{unknown[0]} (keys: {', '.join(allowed)})",
+                          path=path, key=where + unknown[0])
+
+
 def load_body(table: Mapping, *, path: str | Path | None = None,
-              base: Path | None = None) -> RigidBody:
+              base: Path | None = None, prefix: str = "body") -> RigidBody:
     """A :class:`RigidBody` from a config's ``[body]`` table (see the module docstring).
 
-    ``base`` resolves a relative ``shape_points`` file (default: the config's folder).
+    ``base`` resolves a relative ``shape_points`` file (default: the config's folder);
+    ``prefix`` is the table's key in errors (``individuals.A1`` for an individual's).
+
+    Raises
+    ------
+    ConfigError
+        For a missing, malformed or unknown key.
     """
-    where = "body."
+    where = prefix + "."
+    _check_keys(table, BODY_KEYS, where, path)
     base = base or (Path(path).parent if path is not None else Path.cwd())
     length = _number(table, "length_m", where, path)
     inertia = (None if table.get("inertia_kg_m2") is None
@@ -134,14 +158,15 @@ def load_body(table: Mapping, *, path: str | Path | None = None,
                             _number(table, "hip_height_m", where, path), inertia)
     tags_spec = table.get("tags")
     if not isinstance(tags_spec, list) or not tags_spec:
-        raise ConfigError("the body needs at least one [[body.tags]] entry", path=path,
-                          key="body.tags")
+        raise ConfigError(f"the body needs at least one [[{where}tags]] entry", path=path,
+                          key=where + "tags")
     tags = []
     for k, spec in enumerate(tags_spec):
-        w = f"body.tags[{k}]."
+        w = f"{where}tags[{k}]."
         if not isinstance(spec, Mapping):
-            raise ConfigError(f"body.tags[{k}] must be a table ([[body.tags]])", path=path,
-                              key=f"body.tags[{k}]")
+            raise ConfigError(f"{where}tags[{k}] must be a table ([[{where}tags]])", path=path,
+                              key=f"{where}tags[{k}]")
+        _check_keys(spec, TAG_KEYS, w, path)
         if "id" not in spec:
             raise ConfigError(f"missing key {w}id", path=path, key=w + "id")
         if not isinstance(spec["id"], int) or isinstance(spec["id"], bool):
@@ -172,8 +197,9 @@ def load_body(table: Mapping, *, path: str | Path | None = None,
         if "width_m" not in table or "height_m" not in table:
             raise ConfigError(
                 "the body has no shape, which the trial's contact tests (gap floor, side "
-                "walls) need: give body.width_m and body.height_m (an ellipsoid around the "
-                "CoM), body.box_m or body.shape_points", path=path, key="body.width_m")
+                f"walls) need: give {where}width_m and {where}height_m (an ellipsoid around "
+                f"the CoM), {where}box_m or {where}shape_points", path=path,
+                key=where + "width_m")
         ellipsoid = np.array([length, _number(table, "width_m", where, path),
                               _number(table, "height_m", where, path)]) / 2
     if "head_m" in table:
@@ -181,7 +207,7 @@ def load_body(table: Mapping, *, path: str | Path | None = None,
     elif shape is not None:
         head = shape[np.argmax(shape[:, 0])]
     else:
-        raise ConfigError("give body.head_m or body.shape_points (for the head)", path=path,
-                          key="body.head_m")
+        raise ConfigError(f"give {where}head_m or {where}shape_points (for the head)",
+                          path=path, key=where + "head_m")
     return RigidBody(str(table.get("name", "body")), tuple(tags), head, template, shape,
                      ellipsoid)
