@@ -537,7 +537,9 @@ def reconstruct(
         from gaptrack.viz import write_recording
 
         write_recording(output / "recording.rrd", cameras=cameras,
-                        config=replace(cfg, frame_offsets=result.frame_offsets),
+                        config=replace(cfg.for_individual(result.individual)
+                                       if result.individual else cfg,
+                                       frame_offsets=result.frame_offsets),
                         videos={camera_name(v): v for v in videos}, result=result,
                         trial_name=output.name, gap_length_m=gap_length_m)
     seen = int((result.body.n_cameras > 0).sum())

@@ -31,6 +31,7 @@ import pandas as pd
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
+from gaptrack.body.model import RigidBody
 from gaptrack.config import PipelineConfig
 from gaptrack.errors import ConfigError, InputError
 from gaptrack.geometry.camera import Camera
@@ -58,8 +59,9 @@ this fraction of the other's."""
 
 @dataclass(frozen=True)
 class TrialResult:
-    """Tables of one reconstructed trial, what could not be computed, and the frame
-    offsets used (the config's, or those of the cameras' trigger frames)."""
+    """Tables of one reconstructed trial, what could not be computed, the frame
+    offsets used (the config's, or those of the cameras' trigger frames) and the
+    individual whose body was fitted (``""``: the config has no ``[individuals]``)."""
 
     detections: pd.DataFrame
     poses: pd.DataFrame
@@ -68,6 +70,7 @@ class TrialResult:
     kinematics: pd.DataFrame | None = None
     trial: pd.DataFrame | None = None
     frame_offsets: dict[str, int] = field(default_factory=dict)
+    individual: str = ""
 
 
 def align_to_triggers(config: PipelineConfig, infos: Mapping[str, MediaInfo]
@@ -173,9 +176,46 @@ def _pose_row(frame: int, fps: float, pose: TagPose | None, config: PipelineConf
 
 
 def detection_options(config: PipelineConfig) -> DetectOptions:
-    """Detector options of a config: code list (or the body's IDs) and smallest tag side."""
-    ids = tuple(config.body.tag_ids) if config.codebook is None else None
+    """Detector options of a config: code list (or the IDs of its bodies, every
+    individual's) and smallest tag side."""
+    ids = tuple(config.tag_ids) if config.codebook is None else None
     return DetectOptions(config.codebook or "master", ids, min_side_px=config.min_tag_side_px)
+
+
+def identify_individual(detections: pd.DataFrame, individuals: Mapping[str, RigidBody]
+                        ) -> str:
+    """The individual whose tags a trial's detections show.
+
+    Parameters
+    ----------
+    detections : the trial's ``detections`` table.
+    individuals : individual name -> body (tag IDs distinct between individuals).
+
+    Returns
+    -------
+    The name of the one individual of which any tag was detected.
+
+    Raises
+    ------
+    InputError
+        If no individual's tag was detected, or tags of several were: the trial needs its
+        individual named (the message counts the detections of each).
+    """
+    counts = detections.tag_id.value_counts()
+    seen = {name: int(counts.reindex(body.tag_ids, fill_value=0).sum())
+            for name, body in individuals.items()}
+    seen = {name: n for name, n in seen.items() if n}
+    if len(seen) == 1:
+        return next(iter(seen))
+    hint = "name the trial's individual ([[trial]] individual or the trials table)"
+    if not seen:
+        raise InputError("the trial's individual is unknown: no tag of any individual was "
+                         "detected (" + "; ".join(f"{name}: tags {body.tag_ids}" for name, body
+                                                  in individuals.items()) + ")", hint=hint)
+    raise InputError("the trial's individual is ambiguous: tags of several individuals were "
+                     "detected (" + "; ".join(
+                         f"{name}: {n} detections of tags {individuals[name].tag_ids}"
+                         for name, n in seen.items()) + ")", hint=hint)
 
 
 def detect_trial(by_camera: Mapping[str, Path], config: PipelineConfig, *,
@@ -498,7 +538,9 @@ def reconstruct_trial(videos: Sequence[str | Path], cameras: Sequence[Camera],
     """Detect, then estimate every tag's and the body's pose in every trial frame.
 
     With ``gap_length_m`` (``inf`` for a cliff) the kinematics and the trial's
-    classification are computed too (:mod:`gaptrack.kinematics`).
+    classification are computed too (:mod:`gaptrack.kinematics`). With ``[individuals]``
+    in the config, the body is ``individual``'s, or (none named) that of the individual
+    whose tags were detected (:func:`identify_individual`).
     """
     if gap_length_m is not None and np.isfinite(gap_length_m) and not (
             config.track.gap_depth_m > 0):  # before the long work, not after it
@@ -506,13 +548,16 @@ def reconstruct_trial(videos: Sequence[str | Path], cameras: Sequence[Camera],
                           "for the floor-contact test", path=config.path, key="track.gap_depth_m")
     by_camera, warnings, config = check_inputs([Path(v) for v in videos], cameras, config)
     detections = detect_trial(by_camera, config, jobs=jobs, progress=progress)
+    if config.individuals:
+        individual = individual or identify_individual(detections, config.individuals)
+        config = config.for_individual(individual)
     poses, body, pose_warnings = estimate_poses(detections, by_camera, cameras, config)
     kin = trial = None
     if gap_length_m is not None:
         kin, trial = trial_kinematics(body, config, gap_length_m=gap_length_m,
                                       trial_name=trial_name, individual=individual)
     return TrialResult(detections, poses, body, warnings + pose_warnings, kin, trial,
-                       dict(config.frame_offsets))
+                       dict(config.frame_offsets), individual if config.individuals else "")
 
 
 def _poses_frame(rows: list[dict]) -> pd.DataFrame:

@@ -5,6 +5,7 @@ stage       key (besides the gaptrack version)          outputs
 =========== =========================================== ====================================
 detect      camera media digests, detector options      ``detections.parquet``
 poses       detect key, calibration digest, body,       ``poses.parquet``, ``body.parquet``
+            individuals, the trial's individual,
             track placement, frame offsets, fps
 kinematics  poses key, gap length, ``[classify]``,      ``kinematics.parquet``,
             body, track width and gap depth, trial      ``trial.parquet``
@@ -17,6 +18,10 @@ back when a later stage needs them); ``force`` recomputes all. Files a stage wri
 claimed in the manifest before it starts (:mod:`gaptrack.session.cache`), so they may be
 replaced later; any other existing file of those names is refused without ``force``.
 Kinematics run only for a trial with a gap length.
+
+With ``[individuals]`` in the config a trial runs with its individual's body: the one its
+``individual`` names, else the one whose tags its detections show (identified after the
+detect stage; tags of none or of several individuals fail the trial with that reason).
 """
 
 from __future__ import annotations
@@ -56,6 +61,7 @@ from gaptrack.reconstruct.run import (
     detect_trial,
     detection_options,
     estimate_poses,
+    identify_individual,
     trial_kinematics,
 )
 from gaptrack.session.cache import (
@@ -231,6 +237,7 @@ class _TrialRun:
         self.frames_reported = 0
         self.import_when_detecting: str | None = None  # see _detect
         self.poses_so_far: PoseSolver | None = None  # see _detect
+        self.individual = task.trial.individual  # or the one its tags show (see execute)
 
     def table(self, name: str) -> pd.DataFrame:
         """A table of this trial: computed in this run, else read from its file."""
@@ -286,21 +293,30 @@ class _TrialRun:
         self.config = config
         self.warnings += warnings + input_warnings
         task.out.mkdir(parents=True, exist_ok=True)
+        # with [individuals], the trial's body: the one it names, else (after detection)
+        # the one whose tags were detected
+        inferred = bool(config.individuals) and not trial.individual
+        if config.individuals and trial.individual:
+            self.config = config.for_individual(trial.individual)
 
         detect_key = stage_key("detect", {c: media_digest(v) for c, v in by_camera.items()},
                                detection_options(config))
         key = stage_key("poses", POSE_RULES, detect_key, file_digest(task.calibration),
-                        config.body,
+                        self.config.body, config.individuals, trial.individual,
                         {"origin_m": config.track.origin, "yaw": config.track.yaw},
                         config.frame_offsets, config.fps)
-        fit_poses = task.force or not self.manifest.up_to_date("poses", key)
+        fit_poses = not inferred and (task.force or not self.manifest.up_to_date("poses", key))
         self.stage("detect", detect_key, lambda: self._detect(by_camera, cameras, fit_poses))
+        if inferred:
+            self.individual = identify_individual(self.table("detections"),
+                                                  config.individuals)
+            self.config = config.for_individual(self.individual)
         self.stage("poses", key, lambda: self._poses(by_camera, cameras))
         if has_gap(trial):
             key = stage_key("kinematics", CLASSIFY_RULES, key, trial.gap_length_m,
                             config.classify,
-                            config.body, config.track.width_m, config.track.gap_depth_m,
-                            trial.name, trial.individual)
+                            self.config.body, config.track.width_m, config.track.gap_depth_m,
+                            trial.name, self.individual)
             self.stage("kinematics", key, self._kinematics)
         else:
             self.warnings.append("no gap length: kinematics and outcome skipped")
@@ -340,7 +356,7 @@ class _TrialRun:
         trial = self.task.trial
         kin, table = trial_kinematics(self.table("body"), self.config,
                                       gap_length_m=trial.gap_length_m, trial_name=trial.name,
-                                      individual=trial.individual)
+                                      individual=self.individual)
         self.write("kinematics", kin)
         self.write("trial", table)
         warning = gap_length_warning(trial.gap_length_m, self.config.body.template.length_m)

@@ -22,7 +22,7 @@ the same scene, noise and truth in every format.
 from __future__ import annotations
 
 import shutil
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import ExitStack
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -42,7 +42,7 @@ from gaptrack.io.media import VideoWriter
 from gaptrack.io.sequence import SequenceWriter
 from gaptrack.io.tables import TRUTH_BODY, TRUTH_CORNERS, TRUTH_TAGS, TRUTH_TRIAL, write_table
 from gaptrack.synth.hazards import Hazards
-from gaptrack.synth.presets import StudioPreset
+from gaptrack.synth.presets import BodySpec, StudioPreset
 from gaptrack.synth.render import Quad, Renderer, finish
 from gaptrack.synth.scenes import (
     FLAT_WHITE,
@@ -359,14 +359,38 @@ def _imwrite(cv2, path: Path, image: NDArray) -> None:
 def simulate_session(preset: StudioPreset, trials: Sequence[tuple[str, TrialSpec]], out: Path,
                      *, settings: RenderSettings | None = None, force: bool = False,
                      progress: Progress | None = None, jobs: int = 1,
-                     media: str = "mp4") -> Path:
+                     media: str = "mp4", individuals: Mapping[str, BodySpec] | None = None,
+                     individual_of: Mapping[str, str] | None = None) -> Path:
     """Write a complete studio session (see the module docstring); returns ``out``.
 
     With ``jobs > 1`` trials render in that many worker processes (progress is then
     reported per finished trial). The hazards are the settings', else the preset's.
     ``media`` is the trials' format (:data:`MEDIA`).
+
+    ``individuals`` (name -> body: its own tag ID, tag offset, size) makes a session of
+    several individuals: trial ``t`` is run by ``individual_of[t]``, and the config gets
+    one ``[individuals.<name>]`` body each (the preset's body as the ``[body]`` defaults)
+    but says nowhere who ran which trial: the pipeline tells it from the tags seen.
+
+    Raises
+    ------
+    ConfigError
+        For an unknown media format, or a trial without an individual of ``individuals``.
+    OutputExistsError
+        If a session exists in ``out`` and not ``force``.
     """
     check_media(media)
+    individuals = dict(individuals or {})
+    individual_of = dict(individual_of or {})
+    if individuals:
+        lost = [n for n, _ in trials if individual_of.get(n) not in individuals]
+        if lost:
+            raise ConfigError(f"trial(s) {', '.join(lost)} have no individual of "
+                              f"{', '.join(individuals)}", hint="map every trial to one")
+
+    def run_by(name: str) -> StudioPreset:
+        """The preset with the body of the individual that runs trial ``name``."""
+        return replace(preset, body=individuals[individual_of[name]]) if individuals else preset
     settings = (settings or RenderSettings()).resolved(preset)
     out = Path(out)
     config = out / "session.toml"
@@ -389,14 +413,14 @@ def simulate_session(preset: StudioPreset, trials: Sequence[tuple[str, TrialSpec
                  lambda p: p.write_text(render_toml(preset, settings)), force=True)
     if jobs <= 1:
         for name, spec in trials:
-            render_trial(preset, spec, out / "trials" / name, name, cameras, settings,
+            render_trial(run_by(name), spec, out / "trials" / name, name, cameras, settings,
                          progress, force=True, media=media)
     else:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
         with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn")) as pool:
-            futures = {pool.submit(render_trial, preset, spec, out / "trials" / name, name,
+            futures = {pool.submit(render_trial, run_by(name), spec, out / "trials" / name, name,
                                    cameras, settings, None, True, media): (name, spec)
                        for name, spec in trials}
             for done, fut in enumerate(as_completed(futures), 1):
@@ -404,7 +428,8 @@ def simulate_session(preset: StudioPreset, trials: Sequence[tuple[str, TrialSpec
                 if progress:
                     progress(futures[fut][0], done, len(trials))
     write_atomic(config, lambda p: p.write_text(_session_toml(preset, trials, cameras,
-                                                               placement)), force=True)
+                                                               placement, individuals)),
+                 force=True)
     return out
 
 
@@ -420,18 +445,31 @@ def render_toml(preset: StudioPreset, settings: RenderSettings) -> str:
     return "\n".join(lines) + "\n" + settings.hazards.to_toml()
 
 
-def body_toml(preset: StudioPreset) -> list[str]:
-    """The ``[body]`` table of a preset's simulated body (gaptrack.body.model format)."""
-    body = preset.body
+def body_toml(preset: StudioPreset, *, tags: bool = True) -> list[str]:
+    """The ``[body]`` table of a preset's simulated body (gaptrack.body.model format);
+    without ``tags``, no ``[[body.tags]]`` (the defaults of individuals' bodies)."""
+    lines = _body_lines(preset.body, "body", [f'name = "{preset.name}"'])
+    return lines if tags else lines[:lines.index("[[body.tags]]")]
+
+
+def individuals_toml(individuals: Mapping[str, BodySpec]) -> list[str]:
+    """One ``[individuals.<name>]`` table (with its tag) per simulated individual."""
+    return [line for name, body in individuals.items()
+            for line in _body_lines(body, f'individuals."{name}"', [])]
+
+
+def _body_lines(body: BodySpec, table: str, first: list[str]) -> list[str]:
+    """The body table ``[table]`` of a simulated body, then its ``[[table.tags]]``."""
     tb = body.template
-    lines = ["[body]", f'name = "{preset.name}"', f"length_m = {tb.length_m}",
+    lines = [f"[{table}]", *first, f"length_m = {tb.length_m}",
              f"mass_kg = {tb.mass_kg}", f"hip_height_m = {tb.hip_height_m}"]
     if tb.inertia_kg_m2 is not None:
         lines.append(f"inertia_kg_m2 = {tb.inertia_kg_m2}")
     head = ", ".join(f"{v}" for v in body.head_offset)
     offset = ", ".join(f"{v}" for v in body.tag_offset_m)
     box = ", ".join(f"{v}" for v in (body.length_m, body.width_m, body.thickness_m))
-    return [*lines, f"head_m = [{head}]", f"box_m = [{box}]", "", "[[body.tags]]",
+    tags = "[[body.tags]]" if table == "body" else f"[[{table}.tags]]"
+    return [*lines, f"head_m = [{head}]", f"box_m = [{box}]", "", tags,
             f"id = {body.tag_id}",
             f"size_m = {body.tag_size_m}", f"position_m = [{offset}]", ""]
 
@@ -448,8 +486,10 @@ def markers_toml(markers: Sequence[TrackMarker]) -> list[str]:
     return lines
 
 
-def _session_toml(preset: StudioPreset, trials, cameras, placement: Placement) -> str:
-    """The pipeline config of a studio session (track placed in the calibration frame)."""
+def _session_toml(preset: StudioPreset, trials, cameras, placement: Placement,
+                  individuals: Mapping[str, BodySpec]) -> str:
+    """The pipeline config of a studio session (track placed in the calibration frame;
+    with ``individuals``, one body each and the preset's as the defaults)."""
     # the calibration (object) frame relates to the track frame by X_track = R X_obj + p,
     # so the track origin sits at -R^T p in the calibration frame
     origin = -placement.R.T @ placement.p
@@ -462,7 +502,8 @@ def _session_toml(preset: StudioPreset, trials, cameras, placement: Placement) -
         "[track]", "# the track frame in the calibration frame: origin and yaw of +x",
         f"origin_m = [{origin[0]:.6f}, {origin[1]:.6f}, {origin[2]:.6f}]", "yaw_deg = 0.0",
         f"width_m = {preset.track_width_m}", f"gap_depth_m = {preset.gap_depth_m:.6f}", "",
-        *markers_toml(track_markers(preset)), *body_toml(preset),
+        *markers_toml(track_markers(preset)), *body_toml(preset, tags=not individuals),
+        *individuals_toml(individuals),
     ]
     for name, spec in trials:
         gap = "inf" if not np.isfinite(spec.gap_length_m) else f"{spec.gap_length_m:.6f}"
@@ -471,5 +512,5 @@ def _session_toml(preset: StudioPreset, trials, cameras, placement: Placement) -
     return "\n".join(lines)
 
 
-__all__ = ["MEDIA", "RenderSettings", "TrialRender", "render_calibration", "render_toml",
-           "render_trial", "simulate_session"]
+__all__ = ["MEDIA", "RenderSettings", "TrialRender", "individuals_toml", "render_calibration",
+           "render_toml", "render_trial", "simulate_session"]
