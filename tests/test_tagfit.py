@@ -11,14 +11,15 @@ from tests.test_detect import IDS, finish, render, square
 
 
 @settings(max_examples=15, deadline=None)
-@given(side=st.floats(30, 80), angle=st.floats(0, 2 * np.pi), blur=st.floats(0.5, 1.0),
+@given(side=st.floats(30, 80), angle=st.floats(0.15, np.pi / 2 - 0.15), blur=st.floats(0.5, 1.0),
        seed=st.integers(0, 2**31))
 def test_fit_recovers_corners_from_a_cell_off(side, angle, blur, seed):
     """A dim, defocused tag on a uniform surround: from corners up to 0.3 cell off, the
     fit lands within a few hundredths of a pixel of the truth and finds the blur. (The
     model's outermost cells extend outward, so a surround that changes within a cell of
     the tag, such as a white margin on dark ground, biases it: up to 0.1 px at 30 px
-    and 1 px of blur.)"""
+    and 1 px of blur.) Rotations keep 0.15 rad from the pixel axes, where the test's
+    renderer places an edge only to within 1 / (2 SS) px; a square repeats every 90 deg."""
     rng = np.random.default_rng(seed)
     n = int(2 * side + 40)
     truth = square(rng, side, (n / 2, n / 2), angle, 0.06)
