@@ -239,6 +239,31 @@ max_reach_bl float64 BL | max_reach_m in body lengths
 template_d_m float64 m | template's maximal traversable gap length for the same start
 template_d_bl float64 BL | template_d_m in body lengths
 template_traversed bool - | the template predicts traversal (d > L)
+condition string - | experimental condition of the trial (trials table; e.g. tail on / tail off)
+tail_actuation_s float64 s | tail actuation onset minus t_encounter_s (NaN: no tail or none)
+tail_peak_speed_deg_s float64 deg/s | peak tail angular speed relative to the body
+pitch_before_actuation_deg float64 deg | body pitch just before the tail actuation
+pitch_after_actuation_deg float64 deg | body pitch just after the tail's swing ends
+max_pitch_near_edge_deg float64 deg | maximal body pitch from the encounter until the CoM passes
+"""), implied=(("condition", ""), ("tail_actuation_s", float("nan")),
+               ("tail_peak_speed_deg_s", float("nan")),
+               ("pitch_before_actuation_deg", float("nan")),
+               ("pitch_after_actuation_deg", float("nan")),
+               ("max_pitch_near_edge_deg", float("nan"))))
+
+SEGMENTS = TableSchema("segments", "hinged body segment (e.g. the tail) in one trial frame (NaN "
+                       "where it was not posed)", _cols("""
+frame int64 - | trial frame
+time_s float64 s | frame / fps
+segment string - | segment name (``[[body.segments]]`` name, e.g. tail)
+angle_deg float64 deg | rotation about the body's y axis from the zero pose (+: lifts a tail)
+lateral_deg float64 deg | rotation about the body's z axis (free hinges; 0: sagittal)
+twist_deg float64 deg | rotation about the segment's own x axis (free hinges; 0: sagittal)
+angular_velocity_deg_s float64 deg/s | d(angle_deg)/dt, 4-frame averaged like docs/kinematics.md
+n_tags int64 - | segment tags seen in this frame
+n_cameras int64 - | cameras that saw the segment tags fitted (0: no pose)
+reproj_rms_px float64 px | RMS reprojection error of the segment-tag corners fitted
+sd_angle_deg float64 deg | standard deviation of angle_deg (covariance of the fit, body pose held)
 """))
 
 SESSION = TableSchema("session", "trial of a session run (OUT/session.parquet)", _cols("""
@@ -272,6 +297,16 @@ head_bridged bool - | the head reached the far edge above surface level
 traversed bool - | the CoM reached the far side
 outcome string - | traversed, fell, or undecided (the frames end before the outcome shows)
 max_reach_m float64 m | how far past the near edge the head got above the surface (NaN: bridged)
+tail_actuation_s float64 s | tail actuation onset minus t_encounter_s (NaN: no tail or not actuated)
+tail_peak_speed_deg_s float64 deg/s | peak tail angular speed relative to the body
+"""), implied=(("tail_actuation_s", float("nan")), ("tail_peak_speed_deg_s", float("nan"))))
+
+TRUTH_SEGMENTS = TableSchema("truth_segments", "simulated body segment in one frame", _cols("""
+frame int64 - | frame index
+time_s float64 s | time of the frame (mid-exposure)
+segment string - | segment name
+angle_deg float64 deg | rotation about the body's y axis (as in the segments table)
+angular_velocity_deg_s float64 deg/s | exact d(angle_deg)/dt
 """))
 
 TRUTH_BODY = TableSchema("truth_body", "frame of the simulated body (track frame)", _cols("""
@@ -310,8 +345,8 @@ visible bool - | all corners inside the image, printed face toward the camera, n
 
 TABLES: dict[str, TableSchema] = {
     s.name: s
-    for s in (CAMERAS, CALIBRATION, DETECTIONS, POSES, BODY, KINEMATICS, TRIAL, SESSION,
-              TRUTH_TRIAL, TRUTH_BODY, TRUTH_TAGS, TRUTH_CORNERS)
+    for s in (CAMERAS, CALIBRATION, DETECTIONS, POSES, BODY, SEGMENTS, KINEMATICS, TRIAL,
+              SESSION, TRUTH_TRIAL, TRUTH_BODY, TRUTH_SEGMENTS, TRUTH_TAGS, TRUTH_CORNERS)
 }
 
 

@@ -292,6 +292,6 @@ def _finish(row: dict) -> pd.DataFrame:
     for col in TRIAL.names:
         if col.startswith("n_"):
             df[col] = df[col].fillna(0).astype("int64")
-    for col in ("trial", "individual", "status", "reason", "outcome"):
+    for col in ("trial", "individual", "status", "reason", "outcome", "condition"):
         df[col] = df[col].astype("string").fillna("")
     return df

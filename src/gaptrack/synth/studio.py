@@ -306,6 +306,7 @@ def _write_trial_truth(folder: Path, name, preset, spec, motion, times, R_all, c
         "head_bridged": motion.head_bridged, "traversed": motion.traversed,
         "outcome": motion.outcome,
         "max_reach_m": motion.max_reach_m,
+        "tail_actuation_s": np.nan, "tail_peak_speed_deg_s": np.nan,
     }])
     write_table(trial_df, folder / "trial.parquet", TRUTH_TRIAL, force=force)
     write_table(body_df, folder / "body.parquet", TRUTH_BODY, force=force)
