@@ -240,12 +240,14 @@ template_d_m float64 m | template's maximal traversable gap length for the same 
 template_d_bl float64 BL | template_d_m in body lengths
 template_traversed bool - | the template predicts traversal (d > L)
 condition string - | experimental condition of the trial (trials table; e.g. tail on / tail off)
+gap_length_bl float64 BL | gap_length_m in the body lengths of the trial's individual
 tail_actuation_s float64 s | tail actuation onset minus t_encounter_s (NaN: no tail or none)
 tail_peak_speed_deg_s float64 deg/s | peak tail angular speed relative to the body
 pitch_before_actuation_deg float64 deg | body pitch just before the tail actuation
 pitch_after_actuation_deg float64 deg | body pitch just after the tail's swing ends
 max_pitch_near_edge_deg float64 deg | maximal body pitch from the encounter until the CoM passes
-"""), implied=(("condition", ""), ("tail_actuation_s", float("nan")),
+"""), implied=(("condition", ""), ("gap_length_bl", float("nan")),
+               ("tail_actuation_s", float("nan")),
                ("tail_peak_speed_deg_s", float("nan")),
                ("pitch_before_actuation_deg", float("nan")),
                ("pitch_after_actuation_deg", float("nan")),

@@ -162,7 +162,8 @@ def classify_trial(body: pd.DataFrame, *, trial: str, fps: float, model: RigidBo
                           "track.gap_depth_m (m) for the floor-contact test")
     b = model.template.length_m
     row = {"trial": trial, "individual": individual or model.name, "status": "ok",
-           "reason": "", "gap_length_m": gap_length_m, "outcome": UNDECIDED}
+           "reason": "", "gap_length_m": gap_length_m, "gap_length_bl": gap_length_m / b,
+           "outcome": UNDECIDED}
     body_in = body
     body, high_rms = leave_out_high_rms(body_in, opts.max_reproj_rms_px)
     raw = raw_series(body, fps)
