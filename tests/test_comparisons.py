@@ -144,11 +144,11 @@ def test_one_way_anova_for_one_robot_agrees_with_scipy_and_anova_lm():
 
 def test_student_t_test_agrees_with_ttest_ind():
     trials = _animals(seed=3, individuals="R", per_cell=10)
-    trials["tail"] = np.where(np.arange(len(trials)) % 2, "on", "off")
-    trials.loc[trials["tail"] == "on", "omega0_deg_s"] += 60
-    result = t_test(trials, "omega0_deg_s", "tail", "tail on vs off")
-    direct = ttest_ind(trials[trials["tail"] == "off"].omega0_deg_s,
-                       trials[trials["tail"] == "on"].omega0_deg_s, equal_var=True)
+    trials["condition"] = np.where(np.arange(len(trials)) % 2, "on", "off")
+    trials.loc[trials.condition == "on", "omega0_deg_s"] += 60
+    result = t_test(trials, "omega0_deg_s", "condition", "tail on vs off")
+    direct = ttest_ind(trials[trials.condition == "off"].omega0_deg_s,
+                       trials[trials.condition == "on"].omega0_deg_s, equal_var=True)
     assert result.ran and result.test == T_TEST
     assert (result.statistic, result.p) == pytest.approx((direct.statistic, direct.pvalue),
                                                          rel=0, abs=TOL)
@@ -156,8 +156,9 @@ def test_student_t_test_agrees_with_ttest_ind():
     assert result.text().startswith("tail on vs off, initial pitch rate omega0 (deg/s): "
                                     f"Student's t-test: t({len(trials) - 2}) = ")
     results, notes = paper_comparisons(trials)
-    assert [r.test for r in results if r.comparison == "tail groups"] == [T_TEST] * 3
-    assert not any("tail" in n for n in notes)
+    assert [r.test for r in results if r.comparison == "off vs on"] == [T_TEST] * 4 + [
+        ANOVA] * 2
+    assert not any(T_TEST in n for n in notes)
 
 
 def test_paper_comparisons_cover_each_gap_and_name_the_tests():
@@ -170,7 +171,8 @@ def test_paper_comparisons_cover_each_gap_and_name_the_tests():
     across = [r for r in results if r.comparison == "across gap lengths"]
     assert len(across) == 3 and all(r.df[0] == 3 for r in across)
     assert all(r.test == RM_ANOVA for r in results)
-    assert any("no tail or group column" in n for n in notes)
+    assert any(n.startswith(f"{T_TEST} (condition, e.g. tail on vs off): not run, the "
+                            "accepted trials carry 0 non-empty condition(s)") for n in notes)
     first = per_gap[0]
     if first.ran:
         assert first.text().split(": ")[1] == RM_ANOVA
@@ -211,7 +213,7 @@ def test_summarize_applies_and_lists_overrides(tmp_path):
     assert f"- {good}: rejected (collided with the wall (video 3))" in section
     assert "## Comparisons (paper section 2.6)" in text
     assert "repeated-measures ANOVA (individual as subject)" in text
-    assert "Student's t-test (tail on vs off): not run" in text
+    assert "Student's t-test (condition, e.g. tail on vs off): not run" in text
     table = pd.read_csv(tmp_path / "report" / "comparisons.csv")
     assert set(table.test) == {RM_ANOVA}
     ran = table[table.ran]

@@ -42,6 +42,8 @@
     folder = "trials/t01"             # relative to this file
     gap_length_m = 0.04               # or inf for a cliff; absent: no kinematics, no outcome
     individual = "A1"                 # optional: who ran it (statistics per individual)
+    condition = "tail on"             # optional: experimental condition (statistics compare
+                                      # two conditions, e.g. tail on / tail off)
 
     [trials]                # optional: trials by folder (may be combined with [[trial]])
     pattern = "trials/*"              # glob relative to this file; each folder is one trial,
@@ -51,8 +53,8 @@
 
 ``trials.table`` is a CSV file with a header row and the columns ``trial`` (a folder name
 the pattern matches), ``gap_length_m`` (a number or ``inf``; an empty cell takes the
-``[trials]`` default) and optionally ``individual``; other columns are ignored. Trial names
-must be unique across ``[[trial]]`` and the folders.
+``[trials]`` default) and optionally ``individual`` and ``condition``; other columns are
+ignored. Trial names must be unique across ``[[trial]]`` and the folders.
 
 With ``[individuals.<name>]`` tables, each trial is reconstructed with its individual's
 body: the one its ``individual`` names (``[[trial]]`` or the trials table), else the one
@@ -157,7 +159,8 @@ class TrialEntry:
     """One trial of a session: its folder of videos and what is known about it.
 
     ``problem`` is empty, or says (``file:line: message``) why a per-trial value is
-    malformed; ``gap_length_m`` is then NaN.
+    malformed; ``gap_length_m`` is then NaN. ``condition`` is the trial's experimental
+    condition (e.g. ``tail on``; empty when not given), copied into its trial table.
     """
 
     name: str
@@ -165,6 +168,7 @@ class TrialEntry:
     gap_length_m: float
     individual: str = ""
     problem: str = ""
+    condition: str = ""
 
 
 @dataclass(frozen=True)
@@ -571,8 +575,13 @@ def _trials(data: Mapping, src: _Source) -> tuple[TrialEntry, ...]:
             problems.append(f"{src.at(where + 'individual')}: {where}individual must be a "
                             f"name (got {individual!r})")
             individual = ""
+        condition = entry.get("condition", "")
+        if not isinstance(condition, str):
+            problems.append(f"{src.at(where + 'condition')}: {where}condition must be a "
+                            f"name (got {condition!r})")
+            condition = ""
         add(TrialEntry(entry["name"], base / entry["folder"], gap, str(individual),
-                       "; ".join(problems)),
+                       "; ".join(problems), condition.strip()),
             f"{src.at(where + 'name')} ([[trial]])", where + "name")
     spec = _table(data, "trials", src, required=False)
     if not spec:
@@ -602,17 +611,19 @@ def _trials(data: Mapping, src: _Source) -> tuple[TrialEntry, ...]:
                             "trials.table")
         rows = _trial_table(base / spec["table"], {f.name for f in folders}, src)
     for folder in folders:
-        line, gap_text, individual = rows.get(folder.name, (0, "", ""))
+        line, gap_text, individual, condition = rows.get(folder.name, (0, "", "", ""))
         gap, problem = _gap_length(gap_text) if gap_text else (default, "")
         if problem:
             problem = f"{base / spec['table']}:{line}: trial {folder.name}: {problem}"
-        add(TrialEntry(folder.name, folder, gap, individual, problem),
+        add(TrialEntry(folder.name, folder, gap, individual, problem, condition),
             f"folder {folder} ({src.at('trials.pattern')}, trials.pattern)", "trials.pattern")
     return tuple(entries)
 
 
-def _trial_table(path: Path, folders: set[str], src: _Source) -> dict[str, tuple[int, str, str]]:
-    """Rows of ``trials.table``: folder name -> (line, gap length text, individual)."""
+def _trial_table(path: Path, folders: set[str], src: _Source
+                 ) -> dict[str, tuple[int, str, str, str]]:
+    """Rows of ``trials.table``: folder name -> (line, gap length text, individual,
+    condition)."""
     try:
         with path.open(newline="") as file:
             reader = csv.DictReader(file)
@@ -622,8 +633,9 @@ def _trial_table(path: Path, folders: set[str], src: _Source) -> dict[str, tuple
             if missing:
                 raise ConfigError(f"missing column(s) {', '.join(missing)} (columns: "
                                   f"{', '.join(header) or 'none'})", path=path, line=1,
-                                  hint="the header row needs trial,gap_length_m[,individual]")
-            rows: dict[str, tuple[int, str, str]] = {}
+                                  hint="the header row needs trial,gap_length_m[,individual]"
+                                       "[,condition]")
+            rows: dict[str, tuple[int, str, str, str]] = {}
             for row in reader:
                 line = reader.line_num
                 name = (row["trial"] or "").strip()
@@ -634,7 +646,8 @@ def _trial_table(path: Path, folders: set[str], src: _Source) -> dict[str, tuple
                     raise ConfigError(f"trial {name!r} is listed twice (lines "
                                       f"{rows[name][0]} and {line})", path=path, line=line)
                 rows[name] = (line, (row["gap_length_m"] or "").strip(),
-                              (row.get("individual") or "").strip())
+                              (row.get("individual") or "").strip(),
+                              (row.get("condition") or "").strip())
     except (OSError, UnicodeDecodeError, csv.Error) as err:
         raise src.error(f"trials.table: cannot read {path} ({err})", "trials.table") from err
     return rows

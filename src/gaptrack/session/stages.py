@@ -316,7 +316,7 @@ class _TrialRun:
             key = stage_key("kinematics", CLASSIFY_RULES, key, trial.gap_length_m,
                             config.classify,
                             self.config.body, config.track.width_m, config.track.gap_depth_m,
-                            trial.name, self.individual)
+                            trial.name, self.individual, trial.condition)
             self.stage("kinematics", key, self._kinematics)
         else:
             self.warnings.append("no gap length: kinematics and outcome skipped")
@@ -358,7 +358,7 @@ class _TrialRun:
                                       gap_length_m=trial.gap_length_m, trial_name=trial.name,
                                       individual=self.individual)
         self.write("kinematics", kin)
-        self.write("trial", table)
+        self.write("trial", table.assign(condition=trial.condition))
         warning = gap_length_warning(trial.gap_length_m, self.config.body.template.length_m)
         return [warning] if warning else []
 

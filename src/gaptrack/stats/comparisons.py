@@ -11,8 +11,11 @@ and scipy.
   (``statsmodels.stats.multicomp.pairwise_tukeyhsd``) on the same table the ANOVA saw
   (after a repeated-measures ANOVA: the individual means, compared as independent
   groups; statsmodels has no within-subject Tukey).
-* Two groups (tail on vs off, a ``tail`` or ``group`` column): **Student's t-test**
-  (``scipy.stats.ttest_ind`` with equal variances) on the trials.
+* Two conditions (the trial table's ``condition``, e.g. tail on vs off, when the accepted
+  trials carry exactly two non-empty ones): **Student's t-test** (``scipy.stats.ttest_ind``
+  with equal variances) on the trials, and for the tailed robot's comparisons of section
+  3.5 (omega0 and the maximal pitch over the near edge) also the ANOVA above over the two
+  conditions.
 
 Group summaries are means +- s.d. of individual means (with one individual: of its trials).
 A test that cannot be run (too few individuals, trials or conditions) is returned with
@@ -30,13 +33,23 @@ ALPHA = 0.05
 """Significance level at which the ANOVA is followed by Tukey's HSD."""
 METRICS = {"v0_m_s": "approach speed v0 (m/s)", "beta0_deg": "initial pitch beta0 (deg)",
            "omega0_deg_s": "initial pitch rate omega0 (deg/s)"}
-"""The metrics the paper compares (section 3.4, 3.5), with their report names."""
+"""The metrics the paper compares between outcomes and gaps (section 3.4), report names."""
+CONDITION_METRICS = {**METRICS,
+                     "max_pitch_near_edge_deg": "maximal pitch over the near edge (deg)"}
+"""The metrics compared between the two conditions (section 3.5)."""
+SECTION_35 = (("omega0_deg_s", "ANOVA", "P = 0.011, ANOVA"),
+              ("beta0_deg", "t-test", "P = 0.8, Student's t-test"),
+              ("max_pitch_near_edge_deg", "ANOVA", "P = 0.045, ANOVA"))
+"""The tailed robot's comparisons in section 3.5: metric, test, the paper's result."""
+TAIL_COLUMNS = {"tail_actuation_s": "tail actuation onset - encounter (s)",
+                "tail_peak_speed_deg_s": "tail peak angular speed (deg/s)",
+                "pitch_before_actuation_deg": "pitch before actuation (deg)",
+                "pitch_after_actuation_deg": "pitch after actuation (deg)"}
+"""Tail kinematics summarised per condition where measured."""
 RM_ANOVA = "repeated-measures ANOVA (individual as subject)"
 ANOVA = "one-way ANOVA"
 T_TEST = "Student's t-test"
 TUKEY = "Tukey's HSD"
-GROUP_COLUMNS = ("tail", "group")
-"""Columns naming the two groups of the t-test, the first one present is used."""
 
 
 @dataclass(frozen=True)
@@ -72,7 +85,7 @@ class Comparison:
 
     def text(self) -> str:
         """The result as the paper writes it, e.g. ``F(1, 6) = 4.21, P = 0.086``."""
-        name = METRICS.get(self.metric, self.metric)
+        name = CONDITION_METRICS.get(self.metric, self.metric)
         if not self.ran:
             return f"{self.comparison}, {name}: {self.test} not run ({self.note})"
         if self.test == T_TEST:
@@ -203,12 +216,11 @@ def gap_label(gap_length_m: float) -> str:
 def paper_comparisons(trials: pd.DataFrame) -> tuple[list[Comparison], list[str]]:
     """The section 2.6 / 3 comparisons on the accepted trials with an outcome.
 
-    Per finite gap, traversed vs fell; across gaps; and tail on vs off (a ``tail`` or
-    ``group`` column) for approach speed, initial pitch and initial pitch rate. Returns
-    the results and notes on what was not compared and why.
+    Per finite gap, traversed vs fell; across gaps; and between two conditions
+    (:func:`condition_comparisons`). Returns the results and notes on what was not
+    compared and why.
     """
-    ok = trials[(trials.status == "ok") & trials.outcome.isin(["traversed", "fell"])].copy()
-    ok["gap"] = ok.gap_length_m.map(gap_label)
+    ok = decided_trials(trials).assign(gap=lambda t: t.gap_length_m.map(gap_label))
     results, notes = [], []
     for gap, at in ok[np.isfinite(ok.gap_length_m)].groupby("gap_length_m", sort=True):
         for metric in METRICS:
@@ -218,13 +230,80 @@ def paper_comparisons(trials: pd.DataFrame) -> tuple[list[Comparison], list[str]
         results += [anova(ok, metric, "gap", "across gap lengths") for metric in METRICS]
     else:
         notes.append(f"across gap lengths: not compared ({ok.gap.nunique()} gap length)")
-    column = next((c for c in GROUP_COLUMNS if c in ok.columns), None)
-    if column is None:
-        notes.append(f"{T_TEST} (tail on vs off): not run, the trials table has no "
-                     f"{' or '.join(GROUP_COLUMNS)} column")
-    else:
-        results += [t_test(ok, metric, column, f"{column} groups") for metric in METRICS]
-    return results, notes
+    by_condition, note = condition_comparisons(trials)
+    return results + by_condition, notes + ([note] if note else [])
+
+
+def decided_trials(trials: pd.DataFrame) -> pd.DataFrame:
+    """The accepted trials with an outcome (traversed or fell), ``condition`` filled."""
+    ok = trials[(trials.status == "ok") & trials.outcome.isin(["traversed", "fell"])]
+    condition = ok.get("condition", pd.Series("", index=ok.index))
+    return ok.assign(condition=condition.fillna("").astype(str).str.strip())
+
+
+def condition_pair(trials: pd.DataFrame) -> tuple[str, str] | None:
+    """The two non-empty conditions of the decided trials, sorted; None unless exactly two."""
+    levels = sorted(set(decided_trials(trials).condition) - {""})
+    return (levels[0], levels[1]) if len(levels) == 2 else None
+
+
+def condition_label(pair: tuple[str, str]) -> str:
+    """The comparison name of two conditions, e.g. ``tail off vs tail on``."""
+    return f"{pair[0]} vs {pair[1]}"
+
+
+def condition_comparisons(trials: pd.DataFrame) -> tuple[list[Comparison], str]:
+    """Student's t-tests between the two conditions, and section 3.5's ANOVAs.
+
+    A t-test for each of :data:`CONDITION_METRICS` and the ANOVA (repeated-measures with
+    several individuals, one-way with one) of omega0 and of the maximal pitch over the
+    near edge, on the decided trials of the two conditions (trials of no condition left
+    out). Returns the results and, when not run, the reason (else "").
+    """
+    ok = decided_trials(trials)
+    pair = condition_pair(trials)
+    if pair is None:
+        levels = sorted(set(ok.condition) - {""})
+        return [], (f"{T_TEST} (condition, e.g. tail on vs off): not run, the accepted "
+                    f"trials carry {len(levels)} non-empty condition(s)"
+                    f"{' (' + ', '.join(levels) + ')' if levels else ''}; needs exactly two")
+    data = ok[ok.condition.isin(pair)]
+    data = data.assign(**{m: np.nan for m in CONDITION_METRICS if m not in data})
+    label = condition_label(pair)
+    results = [t_test(data, metric, "condition", label) for metric in CONDITION_METRICS]
+    results += [anova(data, metric, "condition", label)
+                for metric, test, _ in SECTION_35 if test == "ANOVA"]
+    return results, ""
+
+
+def section_35(results: list[Comparison], pair: tuple[str, str]
+               ) -> list[tuple[Comparison, str]]:
+    """The results of the section 3.5 comparisons of ``pair``, each with the paper's."""
+    label = condition_label(pair)
+    out = []
+    for metric, test, paper in SECTION_35:
+        wanted = (T_TEST,) if test == "t-test" else (RM_ANOVA, ANOVA)
+        out += [(r, paper) for r in results
+                if r.comparison == label and r.metric == metric and r.test in wanted]
+    return out
+
+
+def condition_summary(trials: pd.DataFrame) -> pd.DataFrame:
+    """Tail kinematics (:data:`TAIL_COLUMNS`) per condition where measured (non-NaN).
+
+    One row per column and condition: mean +- s.d. of individual means (one individual:
+    of its trials), N individuals, n trials. Empty when no trial has tail kinematics.
+    """
+    ok = decided_trials(trials)
+    rows = []
+    for column, name in TAIL_COLUMNS.items():
+        measured = ok.dropna(subset=[column]) if column in ok else ok.iloc[:0]
+        rows += [{"quantity": name, "column": column, "condition": g.level or "(none)",
+                  "mean": g.mean, "sd": g.sd, "n_individuals": g.n_individuals,
+                  "n_trials": g.n_trials}
+                 for g in group_summaries(measured, column, "condition")]
+    return pd.DataFrame(rows, columns=["quantity", "column", "condition", "mean", "sd",
+                                       "n_individuals", "n_trials"])
 
 
 def results_table(results: list[Comparison]) -> pd.DataFrame:

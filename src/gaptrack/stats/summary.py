@@ -11,6 +11,12 @@ Multiple logistic regression of success on approach speed, initial pitch, initia
 rate, gap length and (with several individuals) the individual as a factor uses
 statsmodels' ``Logit``; complete separation (common with few trials) is reported rather
 than hidden.
+
+Body lengths are each trial's individual's: the trial table's ``gap_length_bl``. Individuals
+differ (the animals measure 4.6 +- 0.2 cm), so one physical gap is a slightly different
+number of body lengths for each; gaps are therefore grouped by the physical
+``gap_length_m`` and reported with the mean +- s.d. of their ``gap_length_bl``. Older
+tables without ``gap_length_bl`` (NaN) fall back to one session body length.
 """
 
 from __future__ import annotations
@@ -64,16 +70,63 @@ def wilson_interval(successes: int, n: int, level: float = 0.95) -> tuple[float,
     return float(centre - half), float(centre + half)
 
 
-def traversal_by_gap(trials: pd.DataFrame, body_length_m: float) -> pd.DataFrame:
-    """Observed and template-predicted traversal probability per finite gap length."""
+def gap_in_body_lengths(trials: pd.DataFrame, body_length_m: float) -> pd.Series:
+    """Each trial's gap in its individual's body lengths, shape (n_trials,).
+
+    The table's ``gap_length_bl``; where it is NaN (tables written before it existed)
+    ``gap_length_m / body_length_m``.
+    """
+    bl = trials.get("gap_length_bl", pd.Series(np.nan, index=trials.index)).astype(float)
+    return bl.fillna(trials.gap_length_m / body_length_m)
+
+
+def trial_body_lengths(trials: pd.DataFrame, body_length_m: float) -> tuple[pd.Series, int]:
+    """Each trial's body length (m), shape (n_trials,), and how many fell back.
+
+    ``gap_length_m / gap_length_bl`` of the trial (finite gaps); a cliff trial takes its
+    individual's (median over its finite gaps), else ``max_reach_m / max_reach_bl``. A
+    trial of an older table (``gap_length_bl`` NaN) takes ``body_length_m`` and is counted.
+    """
+    nan = pd.Series(np.nan, index=trials.index)
+    bl = trials.get("gap_length_bl", nan).astype(float)
+    direct = (trials.gap_length_m / bl).where(np.isfinite(trials.gap_length_m) & (bl > 0))
+    per_individual = trials.individual.map(direct.groupby(trials.individual).median())
+    reach_bl = trials.get("max_reach_bl", nan).astype(float)
+    reach = (trials.get("max_reach_m", nan) / reach_bl).where(reach_bl > 0)
+    length = direct.fillna(per_individual).fillna(reach).where(bl.notna())
+    return length.fillna(body_length_m).astype(float), int(length.isna().sum())
+
+
+def accepted_conditions(trials: pd.DataFrame) -> list[str]:
+    """The sorted non-empty ``condition`` values of the accepted trials."""
+    if "condition" not in trials:
+        return []
+    ok = trials[trials.status == "ok"].condition.fillna("").astype(str)
+    return sorted(set(ok[ok != ""]))
+
+
+def traversal_by_gap(trials: pd.DataFrame, body_length_m: float,
+                     by: str | None = None) -> pd.DataFrame:
+    """Observed and template-predicted traversal probability per finite gap length.
+
+    One row per physical gap (``gap_length_m``), with the mean +- s.d. of the trials'
+    ``gap_length_bl`` (:func:`gap_in_body_lengths`); with ``by`` (e.g. ``"condition"``)
+    one row per gap and value of that column (first column).
+    """
     ok = trials[(trials.status == "ok") & np.isfinite(trials.gap_length_m)]
+    ok = ok.assign(_bl=gap_in_body_lengths(ok, body_length_m))
+    keys = ["gap_length_m"] if by is None else [by, "gap_length_m"]
     rows = []
-    for gap, group in ok.groupby("gap_length_m"):
+    for key, group in ok.groupby(keys, sort=True):
+        gap = key[-1]
         per = group.groupby("individual").agg(obs=("traversed", "mean"),
                                               pred=("template_traversed", "mean"),
                                               bridged=("head_bridged", "mean"))
         lo, hi = wilson_interval(int(group.traversed.sum()), len(group))
-        rows.append({"gap_length_m": gap, "gap_length_bl": gap / body_length_m,
+        rows.append({**({} if by is None else {by: key[0]}),
+                     "gap_length_m": gap, "gap_length_bl": group._bl.mean(),
+                     "gap_length_bl_sd": group._bl.std(ddof=1) if len(group) > 1
+                     else float("nan"),
                      "n_trials": len(group), "n_individuals": len(per),
                      "p_traversed": per.obs.mean(),
                      "p_traversed_sd_individuals": per.obs.std(ddof=1) if len(per) > 1
