@@ -16,15 +16,22 @@ from test_stats import _write_session
 from typer.testing import CliRunner
 
 from gaptrack.cli import app
+from gaptrack.config import load_config
 from gaptrack.errors import InputError
+from gaptrack.stats import traversal_by_gap
 from gaptrack.stats.comparisons import (
     ANOVA,
+    CONDITION_METRICS,
     RM_ANOVA,
     T_TEST,
+    condition_comparisons,
+    condition_pair,
+    condition_summary,
     group_summaries,
     one_way_anova,
     paper_comparisons,
     rm_anova,
+    section_35,
     t_test,
 )
 from gaptrack.stats.overrides import apply_overrides, read_overrides
@@ -282,3 +289,121 @@ def test_override_outcomes_and_unknown_trials(tmp_path):
     assert err.value.line == 2
     with pytest.raises(InputError, match="cannot read"):
         read_overrides(tmp_path / "missing.csv")
+
+
+def _tailed_robot(seed: int = 8, individuals: str = "R", per_cell: int = 10) -> pd.DataFrame:
+    """Trials of two conditions; tail on raises omega0 and the pitch over the near edge."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for ind in individuals:
+        for condition in ("tail off", "tail on"):
+            on = condition == "tail on"
+            for gap in (0.8, 1.0, np.inf):
+                for k in range(per_cell):
+                    traversed = bool(k < per_cell * (0.3 + 0.4 * on) or gap < 0.9)
+                    rows.append({
+                        "trial": f"{ind}-{condition}-{gap:g}-{k}", "individual": ind,
+                        "status": "ok", "reason": "", "condition": condition,
+                        "gap_length_m": gap * 0.25, "traversed": traversed,
+                        "outcome": "traversed" if traversed else "fell",
+                        "head_bridged": traversed, "template_traversed": traversed,
+                        "v0_m_s": rng.normal(1.9, 0.16), "beta0_deg": rng.normal(1, 3),
+                        "omega0_deg_s": rng.normal(57, 57) if on else rng.normal(-11, 74),
+                        "max_pitch_near_edge_deg": rng.normal(8 if on else 5, 6),
+                        "tail_actuation_s": rng.normal(-0.14, 0.014) if on else np.nan,
+                        "tail_peak_speed_deg_s": rng.normal(315, 40) if on else np.nan,
+                        "pitch_before_actuation_deg": rng.normal(-4, 8) if on else np.nan,
+                        "pitch_after_actuation_deg": rng.normal(8, 6) if on else np.nan})
+    return pd.DataFrame(rows)
+
+
+def test_condition_t_tests_and_section_35_agree_with_scipy():
+    trials = _tailed_robot()
+    trials.loc[trials.index[:3], "condition"] = ""  # no condition: left out of the tests
+    trials.loc[trials.index[3], "status"] = "rejected"
+    used = trials[(trials.status == "ok") & (trials.condition != "")]
+    assert condition_pair(trials) == ("tail off", "tail on")
+    results, note = condition_comparisons(trials)
+    assert note == ""
+    by = {(r.metric, r.test): r for r in results}
+    assert {m for m, t in by if t == T_TEST} == set(CONDITION_METRICS)
+    assert {m for m, t in by if t == ANOVA} == {"omega0_deg_s", "max_pitch_near_edge_deg"}
+    off, on = (used[used.condition == c] for c in ("tail off", "tail on"))
+    for metric in CONDITION_METRICS:
+        direct = ttest_ind(off[metric], on[metric], equal_var=True)
+        r = by[(metric, T_TEST)]
+        assert r.comparison == "tail off vs tail on" and r.n == len(used)
+        assert (r.statistic, r.p) == pytest.approx((direct.statistic, direct.pvalue),
+                                                   rel=0, abs=TOL)
+        assert r.df[0] == len(used) - 2
+    for metric in ("omega0_deg_s", "max_pitch_near_edge_deg"):
+        direct = f_oneway(off[metric], on[metric])
+        r = by[(metric, ANOVA)]
+        assert (r.statistic, r.p) == pytest.approx((direct.statistic, direct.pvalue),
+                                                   rel=0, abs=TOL)
+    assert by[("omega0_deg_s", ANOVA)].p < 0.05  # the built-in tail effect
+    named = section_35(results, ("tail off", "tail on"))
+    assert [(r.metric, r.test, paper) for r, paper in named] == [
+        ("omega0_deg_s", ANOVA, "P = 0.011, ANOVA"),
+        ("beta0_deg", T_TEST, "P = 0.8, Student's t-test"),
+        ("max_pitch_near_edge_deg", ANOVA, "P = 0.045, ANOVA")]
+    # tail kinematics per condition: only where measured
+    tail = condition_summary(trials).set_index(["column", "condition"])
+    assert set(tail.index.get_level_values("condition")) == {"tail on"}
+    before = on.pitch_before_actuation_deg
+    row = tail.loc[("pitch_before_actuation_deg", "tail on")]
+    assert (row["mean"], row["sd"], row["n_trials"]) == pytest.approx(
+        (before.mean(), before.std(ddof=1), len(before)), abs=TOL)
+    # three conditions, or one: not run, and why
+    three = trials.assign(condition=np.where(trials.index % 3 == 0, "x", trials.condition))
+    results, note = condition_comparisons(three)
+    assert results == [] and "carry 3 non-empty condition(s) (tail off, tail on, x)" in note
+
+
+def test_condition_anova_of_several_individuals_is_repeated_measures():
+    trials = _tailed_robot(seed=9, individuals="ABCD", per_cell=3)
+    results, _ = condition_comparisons(trials)
+    r = next(r for r in results if r.metric == "omega0_deg_s" and r.test == RM_ANOVA)
+    row, _ = _direct_rm(trials, "omega0_deg_s", "condition")
+    assert (r.statistic, r.p) == pytest.approx((row["F Value"], row["Pr > F"]), rel=0,
+                                               abs=TOL)
+    assert r.df == (1.0, 3.0)
+    assert [x.test for x, _ in section_35(results, ("tail off", "tail on"))] == [
+        RM_ANOVA, T_TEST, RM_ANOVA]
+
+
+def test_summarize_reports_the_conditions(tmp_path):
+    trials = _tailed_robot(seed=10, per_cell=5)
+    out = _session(tmp_path, trials)
+    summarize([out], tmp_path / "report", body_length_m=0.25)
+    text = (tmp_path / "report" / "summary.md").read_text()
+    assert "Compared: tail off vs tail on" in text
+    for metric in ("omega0_deg_s", "max_pitch_near_edge_deg"):
+        r = next(r for r in condition_comparisons(trials)[0]
+                 if r.metric == metric and r.test == ANOVA)
+        assert f"- {r.text()} (paper: P = 0." in text
+    for name in (RM_ANOVA.split(" (")[0], "ANOVA", "Tukey's HSD", "Student's t-test"):
+        assert name in text
+    by_condition = pd.read_csv(tmp_path / "report" / "by_gap_condition.csv")
+    expected = traversal_by_gap(trials, 0.25, by="condition")
+    np.testing.assert_allclose(by_condition.p_traversed, expected.p_traversed, atol=TOL)
+    assert list(by_condition.condition) == list(expected.condition)
+    tail = pd.read_csv(tmp_path / "report" / "tail_by_condition.csv")
+    assert set(tail.condition) == {"tail on"} and len(tail) == 4
+
+
+def test_config_reads_the_condition(tmp_path):
+    (tmp_path / "trials" / "a").mkdir(parents=True)
+    (tmp_path / "trials" / "b").mkdir()
+    (tmp_path / "trials.csv").write_text("trial,gap_length_m,condition\na,0.2, tail on \nb,,\n")
+    text = (ROOT / "pipelines" / "tailed-robot.toml").read_text()  # has no trials
+    (tmp_path / "robot-shell.csv").write_bytes((ROOT / "pipelines" / "robot-shell.csv")
+                                               .read_bytes())
+    (tmp_path / "c.toml").write_text(text + '\n[[trial]]\nname = "t"\nfolder = "x"\n'
+                                     'condition = "tail off"\n\n[[trial]]\nname = "u"\n'
+                                     'folder = "y"\ncondition = 3\n\n[trials]\n'
+                                     'pattern = "trials/*"\ntable = "trials.csv"\n')
+    trials = {t.name: t for t in load_config(tmp_path / "c.toml").trials}
+    assert trials["t"].condition == "tail off" and trials["a"].condition == "tail on"
+    assert trials["b"].condition == "" and trials["b"].problem == ""
+    assert trials["u"].condition == "" and "condition must be a name" in trials["u"].problem

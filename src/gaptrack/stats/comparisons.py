@@ -95,12 +95,12 @@ class Comparison:
         groups = "; ".join(f"{g.level}: {g.mean:.3g} +- {g.sd:.2g} (N = {g.n_individuals}, "
                            f"n = {g.n_trials})" for g in self.groups)
         note = f"; {self.note}" if self.note else ""
-        return (f"{self.comparison}, {name}: {self.test}: {stat}, P = {_p(self.p)} "
+        return (f"{self.comparison}, {name}: {self.test}: {stat}, P {_p(self.p)} "
                 f"[{groups}]{note}")
 
 
 def _p(p: float) -> str:
-    return "< 0.0001" if p < 1e-4 else f"{p:.2g}"
+    return "< 0.0001" if p < 1e-4 else f"= {p:.2g}"
 
 
 def group_summaries(trials: pd.DataFrame, metric: str, factor: str) -> tuple[GroupSummary, ...]:

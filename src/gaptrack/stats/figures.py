@@ -119,16 +119,28 @@ def _mean_sd(group: pd.DataFrame, column: str) -> tuple[float, float]:
 def _marker(condition: str, pair: tuple[str, str] | None, colour: str) -> dict:
     """Filled circles for the first condition (or without conditions), open for the second."""
     open_ = pair is not None and condition == pair[1]
-    return {"fmt": "o", "color": colour, "mfc": "white" if open_ else colour, "capsize": 3}
+    return {"fmt": "o", "color": colour, "mec": colour, "mfc": "white" if open_ else colour,
+            "capsize": 3}
 
 
-def largest_gap_with_both_outcomes(trials: pd.DataFrame) -> float:
-    """The largest finite ``gap_length_m`` with traversed and failed trials (NaN: none)."""
+def largest_gap_with_both_outcomes(trials: pd.DataFrame,
+                                   pair: tuple[str, str] | None = None) -> float:
+    """The largest finite ``gap_length_m`` with traversed and failed trials (NaN: none).
+
+    With ``pair``, the largest gap where each of the two conditions has both outcomes
+    (the paper's 1 body length for the tailed robot); if there is none, the largest gap
+    with both outcomes over all trials.
+    """
     ok = decided_trials(trials)
     ok = ok[np.isfinite(ok.gap_length_m)]
-    both = ok.groupby("gap_length_m").outcome.nunique()
-    both = both[both == 2]
-    return float(both.index.max()) if len(both) else float("nan")
+    pooled = ok.groupby("gap_length_m").outcome.nunique()
+    candidates = pooled[pooled == 2].index
+    if pair is not None:
+        both = ok[ok.condition.isin(pair)].groupby(["gap_length_m", "condition"]) \
+            .outcome.nunique().unstack()
+        every = both.index[(both.reindex(columns=list(pair)) == 2).all(axis=1)]
+        candidates = every if len(every) else candidates
+    return float(max(candidates)) if len(candidates) else float("nan")
 
 
 def template_circles(trials: pd.DataFrame, gap_length_m: float,
@@ -200,14 +212,14 @@ def template_plot(trials: pd.DataFrame, bodies: dict[str, object],
                           np.radians(omega)[None, :], fall=fall) / body.length_m
         d_beta = max_gap(body, v0[:, None], np.radians(beta)[None, :],
                          np.radians(omega_mean), fall=fall) / body.length_m
-        gap = largest_gap_with_both_outcomes(mine)
+        gap = largest_gap_with_both_outcomes(mine, pair)
         circles = template_circles(mine, gap, pair) if np.isfinite(gap) else pd.DataFrame()
         gap_bl = gap / body.length_m
         label = ", ".join(names)
         panels = (("Fr-omega0", d_omega, omega, "omega0_deg_s",
-                   "initial pitch rate ω0 (° s⁻¹)", f"β0 = {beta_mean:.1f}°"),
+                   "initial pitch rate ω0 (° s⁻¹)", f"at mean β0 = {beta_mean:.1f}°"),
                   ("Fr-beta0", d_beta, beta, "beta0_deg", "initial pitch β0 (°)",
-                   f"ω0 = {omega_mean:.0f}° s⁻¹"))
+                   f"at mean ω0 = {omega_mean:.0f}° s⁻¹"))
         shown = np.concatenate([d_omega[np.isfinite(d_omega)], d_beta[np.isfinite(d_beta)]])
         vmax = float(shown.max()) if shown.size else 1.0
         for ax, (panel, d, y_axis, column, ylabel, title) in zip(row_axes, panels,
@@ -223,7 +235,7 @@ def template_plot(trials: pd.DataFrame, bodies: dict[str, object],
                 x, x_sd = c["froude_mean"], c["froude_sd"]
                 y, y_sd = c[f"{column}_mean"], c[f"{column}_sd"]
                 ax.errorbar([x], [y], xerr=[np.nan_to_num(x_sd)], yerr=[np.nan_to_num(y_sd)],
-                            mec="k", ms=7, label=f"{c['outcome']} {c['condition']}".strip(),
+                            mew=1.5, ms=7, label=f"{c['outcome']} {c['condition']}".strip(),
                             **_marker(c["condition"], pair, colour))
                 plotted.append({**c, "body": label, "panel": panel, "x": x, "x_sd": x_sd,
                                 "y": y, "y_sd": y_sd})
@@ -257,19 +269,20 @@ def condition_probability_plot(by_condition: pd.DataFrame, pair: tuple[str, str]
     maxima = []
     for k, condition in enumerate(pair):
         rows = by_condition[by_condition.condition == condition].sort_values("gap_length_m")
-        p = rows.p_traversed.to_numpy()
+        p = rows.p_traversed.to_numpy(float)
         err = np.vstack([p - rows.ci95_wilson_low, rows.ci95_wilson_high - p])
-        ax_p.errorbar(rows.gap_length_bl, p, yerr=np.clip(err, 0, None), ls="-",
-                      label=condition, mec="k", **_marker(condition, pair, "k"))
+        ax_p.errorbar(rows.gap_length_bl.to_numpy(float), p, yerr=np.clip(err, 0, None), ls="-",
+                      label=condition, **_marker(condition, pair, "k"))
         passed = rows[rows.p_traversed >= 0.5]
         maxima.append({"condition": condition, "max_gap_bl": float(
             passed.gap_length_bl.max()) if len(passed) else float("nan")})
-        ax_d.plot([k], [maxima[-1]["max_gap_bl"]], ms=9, mec="k",
-                  **{key: v for key, v in _marker(condition, pair, "k").items()
-                     if key != "capsize"})
+        style = _marker(condition, pair, "k")
+        ax_d.plot([k], [maxima[-1]["max_gap_bl"]], "o", ms=9, color=style["color"],
+                  mec=style["mec"], mfc=style["mfc"])
     ax_p.set(xlabel="gap length (body lengths)", ylabel="traversal probability",
              ylim=(-0.05, 1.05), title="(a)")
     ax_p.legend(frameon=False)
+    ax_d.set_ylim(bottom=0, top=max(1.0, float(by_condition.gap_length_bl.max())) * 1.1)
     ax_d.set(xticks=[0, 1], xticklabels=list(pair), xlim=(-0.5, 1.5),
              ylabel="largest gap with P(traverse) ≥ 0.5 (body lengths)", title="(b)")
     return fig, pd.DataFrame(maxima)

@@ -25,6 +25,7 @@ from gaptrack.stats.comparisons import (
 from gaptrack.stats.overrides import apply_overrides, read_overrides
 from gaptrack.stats.summary import (
     accepted_conditions,
+    gap_in_body_lengths,
     load_session,
     logistic_regression,
     traversal_by_gap,
@@ -114,9 +115,14 @@ def _figures(report: Path, trials: pd.DataFrame, kinematics: dict, by_gap: pd.Da
         files, circles = figures.template_figure(usable, _template_bodies(usable, config),
                                                  pair, report / "figure6_template")
         made += files
-        gap = circles.gap_length_m.iloc[0] if len(circles) else float("nan")
+        gaps = sorted(set(circles.gap_length_m))
+        at = usable[usable.gap_length_m.isin(gaps)]
+        where = ", ".join(f"{gap_label(g)} ({bl:.2f} BL)" for g, bl in zip(
+            gaps, gap_in_body_lengths(at, body_length_m).groupby(at.gap_length_m).mean(),
+            strict=True))
         lines.append("- figure6_template: template d over (Fr, omega0) and (Fr, beta0); "
-                     + (f"circles at {gap_label(gap)}, the largest gap with both outcomes"
+                     + (f"circles at {where}, the largest gap with both outcomes"
+                        + (" in both conditions (else pooled)" if pair else "")
                         if len(circles) else "no circles: no finite gap has both outcomes"))
     if pair is None:
         lines.append(f"- figure9_conditions: skipped, the accepted trials carry "
