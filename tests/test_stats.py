@@ -88,7 +88,7 @@ def _write_session(folder, trials: pd.DataFrame) -> None:
     for name in ("grip_failure",):
         full[name] = False
     full["outcome"] = np.where(full.traversed, "traversed", "fell")
-    full["condition"] = full.condition.fillna("")
+    full["condition"] = full.condition.astype(object).fillna("")
     full["encounter_frame"] = 10
     full["decision_frame"] = 30
     for name in TRIAL.names:

@@ -750,12 +750,14 @@ def template_sweep(
 def summarize(
     outputs: Annotated[list[Path], typer.Argument(help="Reconstruction output folders.")],
     output: Annotated[Path, typer.Option("-o", "--output", help="Report folder.")],
-    config: Annotated[Path, typer.Option(help="Config with the body (for body lengths).")],
+    config: Annotated[Path, typer.Option(
+        help="Config with the bodies: each individual's template (figure 6); its [body] "
+             "length converts gaps of older trial tables without gap_length_bl.")],
     force: Annotated[bool, typer.Option("--force", help="Overwrite the report.")] = False,
     overrides: Annotated[Path | None, typer.Option(
         help="CSV trial,outcome,rejected,reason of manual decisions, applied first.")] = None,
 ) -> None:
-    """Traversal probability per gap with template prediction, regression, ANOVAs, figures."""
+    """Traversal probability per gap (and condition), regression, ANOVAs, t-tests, figures."""
     from gaptrack.config import load_config
     from gaptrack.stats.report import summarize as run
 

@@ -4,12 +4,16 @@ from __future__ import annotations
 
 import warnings
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
 
 from gaptrack.io.atomic import write_atomic
 from gaptrack.stats.comparisons import decided_trials
+
+if TYPE_CHECKING:
+    from gaptrack.template import TemplateBody
 
 
 def _figure(width: float = 5.0, height: float = 3.6):
@@ -174,7 +178,7 @@ def _axis_around(values: np.ndarray, low: float, high: float, margin: float,
     return np.linspace(lo, hi, n)
 
 
-def template_plot(trials: pd.DataFrame, bodies: dict[str, object],
+def template_plot(trials: pd.DataFrame, bodies: dict[str, TemplateBody],
                   pair: tuple[str, str] | None = None, *, fall: str = "paper"):
     """Figure 6: the template's maximal traversable gap over Fr and omega0, Fr and beta0.
 
@@ -190,13 +194,14 @@ def template_plot(trials: pd.DataFrame, bodies: dict[str, object],
     from matplotlib import colormaps
 
     from gaptrack.template import max_gap
+    from gaptrack.template.model import G
 
     ok = decided_trials(trials).dropna(subset=["froude", "beta0_deg", "omega0_deg_s"])
-    groups: dict[object, list[str]] = {}
+    groups: dict[TemplateBody, list[str]] = {}
     for name in sorted(set(ok.individual.astype(str))):
         groups.setdefault(bodies[name], []).append(name)
     fig = _figure(10.0, 4.2 * len(groups))
-    axes = np.atleast_2d(fig.subplots(len(groups), 2, squeeze=False))
+    axes = fig.subplots(len(groups), 2, squeeze=False)
     cmap = colormaps["viridis"].with_extremes(bad="0.8")
     plotted = []
     for row_axes, (body, names) in zip(axes, groups.items(), strict=True):
@@ -207,7 +212,7 @@ def template_plot(trials: pd.DataFrame, bodies: dict[str, object],
         fr = fr[fr > 0]
         omega = _axis_around(mine.omega0_deg_s.to_numpy(float), -200.0, 200.0, 50.0, 41)
         beta = _axis_around(mine.beta0_deg.to_numpy(float), -10.0, 30.0, 5.0, 41)
-        v0 = fr * np.sqrt(9.81 * body.hip_height_m)
+        v0 = fr * np.sqrt(G * body.hip_height_m)
         d_omega = max_gap(body, v0[:, None], np.radians(beta_mean),
                           np.radians(omega)[None, :], fall=fall) / body.length_m
         d_beta = max_gap(body, v0[:, None], np.radians(beta)[None, :],
@@ -248,7 +253,7 @@ def template_plot(trials: pd.DataFrame, bodies: dict[str, object],
         "n_individuals", "n_trials"])
 
 
-def template_figure(trials: pd.DataFrame, bodies: dict[str, object],
+def template_figure(trials: pd.DataFrame, bodies: dict[str, TemplateBody],
                     pair: tuple[str, str] | None, stem: Path) -> tuple[list[Path], pd.DataFrame]:
     """Write :func:`template_plot` (figure 6) as PNG and PDF; also returns its data."""
     fig, data = template_plot(trials, bodies, pair)

@@ -17,6 +17,7 @@ from gaptrack.stats.comparisons import (
     condition_label,
     condition_pair,
     condition_summary,
+    decided_trials,
     gap_label,
     paper_comparisons,
     results_table,
@@ -82,8 +83,7 @@ def _condition_lines(trials: pd.DataFrame, results: list[Comparison],
 
 def _template_bodies(trials: pd.DataFrame, config) -> dict:
     """Each individual's template body: its ``[individuals.<name>]`` one, else ``[body]``."""
-    individuals = getattr(config, "individuals", {}) or {}
-    return {name: (individuals[name] if name in individuals else config.body).template
+    return {name: config.individuals.get(name, config.body).template
             for name in map(str, trials.individual.unique())}
 
 
@@ -93,7 +93,7 @@ def _figures(report: Path, trials: pd.DataFrame, kinematics: dict, by_gap: pd.Da
     """Write every figure the data support; returns the files and one line per figure."""
     made, lines = [], []
     pair = condition_pair(trials)
-    ok = trials[(trials.status == "ok") & trials.outcome.isin(["traversed", "fell"])]
+    ok = decided_trials(trials)
     finite = ok[np.isfinite(ok.gap_length_m)]
     if len(by_gap):
         made += figures.probability_figure(by_gap, report / "traversal_probability")
