@@ -14,6 +14,7 @@ from gaptrack.stats.comparisons import condition_pair, paper_comparisons
 from gaptrack.stats.figures import (
     FAILED,
     TRAVERSED,
+    _mean_body,
     condition_probability_plot,
     largest_gap_with_both_outcomes,
     outcome_plot,
@@ -22,7 +23,7 @@ from gaptrack.stats.figures import (
 )
 from gaptrack.stats.report import summarize
 from gaptrack.stats.summary import traversal_by_gap, trial_body_lengths
-from gaptrack.template import PRESETS, max_gap
+from gaptrack.template import PRESETS, TemplateBody, max_gap
 
 ROOT = Path(__file__).resolve().parents[1]
 ROBOT_B = 0.25
@@ -221,3 +222,13 @@ def test_summarize_draws_the_figures_or_says_why_not(tmp_path):
            "condition(s)" in text
     assert not (tmp_path / "r2" / "figure9_conditions.png").exists()
     _valid_files(tmp_path / "r2" / "figureS2_outcomes")
+
+
+def test_template_figure_draws_one_surface_for_the_individuals_mean_body():
+    trials = _animals()
+    bodies = {name: TemplateBody(length, 0.0025, 0.005)
+              for name, length in (("A", 0.044), ("B", 0.046), ("C", 0.048))}
+    fig, data = template_plot(trials, bodies)
+    assert data.body.nunique() <= 1 and len(fig.axes) == 3  # two panels and a colour bar
+    mean = _mean_body(list(bodies.values()))
+    assert mean.length_m == pytest.approx(0.046) and mean.inertia_kg_m2 is None

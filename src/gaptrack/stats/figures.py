@@ -178,12 +178,24 @@ def _axis_around(values: np.ndarray, low: float, high: float, margin: float,
     return np.linspace(lo, hi, n)
 
 
+def _mean_body(bodies: list[TemplateBody]) -> TemplateBody:
+    """The individuals' mean template body (one surface per session, as the paper draws
+    one per species; inertia: the mean of the given ones, or the rods' default)."""
+    from gaptrack.template import TemplateBody
+
+    inertia = [b.inertia_kg_m2 for b in bodies if b.inertia_kg_m2 is not None]
+    return TemplateBody(float(np.mean([b.length_m for b in bodies])),
+                        float(np.mean([b.mass_kg for b in bodies])),
+                        float(np.mean([b.hip_height_m for b in bodies])),
+                        float(np.mean(inertia)) if len(inertia) == len(bodies) else None)
+
+
 def template_plot(trials: pd.DataFrame, bodies: dict[str, TemplateBody],
                   pair: tuple[str, str] | None = None, *, fall: str = "paper"):
     """Figure 6: the template's maximal traversable gap over Fr and omega0, Fr and beta0.
 
-    ``bodies`` maps each individual to its :class:`gaptrack.template.TemplateBody`; one row
-    of two panels per distinct body (its individuals' trials): d (body lengths) over
+    ``bodies`` maps each individual to its :class:`gaptrack.template.TemplateBody`; the
+    surfaces are those of the individuals' mean body (:func:`_mean_body`): d (body lengths) over
     (Fr, omega0) at the mean of individual means of beta0, and over (Fr, beta0) at that of
     omega0, with a white contour at the gap of the circles. Circles: mean +- s.d. of
     individual means of the traversed (red) and failed (blue) trials of the largest finite
@@ -197,9 +209,8 @@ def template_plot(trials: pd.DataFrame, bodies: dict[str, TemplateBody],
     from gaptrack.template.model import G
 
     ok = decided_trials(trials).dropna(subset=["froude", "beta0_deg", "omega0_deg_s"])
-    groups: dict[TemplateBody, list[str]] = {}
-    for name in sorted(set(ok.individual.astype(str))):
-        groups.setdefault(bodies[name], []).append(name)
+    names = sorted(set(ok.individual.astype(str)))
+    groups = {_mean_body([bodies[n] for n in names]): names}
     fig = _figure(10.0, 4.2 * len(groups))
     axes = fig.subplots(len(groups), 2, squeeze=False)
     cmap = colormaps["viridis"].with_extremes(bad="0.8")
