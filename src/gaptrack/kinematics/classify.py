@@ -60,10 +60,11 @@ from gaptrack.body.model import RigidBody
 from gaptrack.errors import ConfigError
 from gaptrack.geometry.rotations import euler_to_matrix
 from gaptrack.io.tables import TRIAL
-from gaptrack.kinematics.series import WINDOW, initial_conditions, raw_series
+from gaptrack.kinematics.series import WINDOW, initial_conditions, moving_mean, raw_series
+from gaptrack.kinematics.tail import tail_kinematics
 from gaptrack.template.model import max_gap
 
-RULES = "classify-2"
+RULES = "classify-3"
 """Version of the rules below, part of the session cache key of the trial table."""
 UNDECIDED = "undecided"
 _PRE_ENCOUNTER = 10  # frames before the encounter in the lost-tag window
@@ -148,12 +149,16 @@ def leave_out_high_rms(body: pd.DataFrame, max_reproj_rms_px: float
 def classify_trial(body: pd.DataFrame, *, trial: str, fps: float, model: RigidBody,
                    gap_length_m: float, gap_depth_m: float, track_width_m: float,
                    options: ClassifyOptions | None = None,
-                   individual: str = "") -> pd.DataFrame:
+                   individual: str = "", segments: pd.DataFrame | None = None
+                   ) -> pd.DataFrame:
     """The one-row ``trial`` table of a reconstructed trial (see the module docstring).
 
     ``body`` is a ``body`` table; its ``reproj_rms_px`` and ``single_camera`` columns,
-    where present, tell which frames are measured. Raises ConfigError for a finite gap
-    without a positive finite ``gap_depth_m`` (the floor test needs it).
+    where present, tell which frames are measured. ``segments`` (a ``segments`` table)
+    gives an accepted trial its tail columns (:mod:`gaptrack.kinematics.tail`; NaN without
+    a tail or its actuation); ``max_pitch_near_edge_deg`` is filled for every accepted
+    trial. Raises ConfigError for a finite gap without a positive finite ``gap_depth_m``
+    (the floor test needs it).
     """
     opts = options or ClassifyOptions()
     finite_gap = bool(np.isfinite(gap_length_m))
@@ -281,6 +286,16 @@ def classify_trial(body: pd.DataFrame, *, trial: str, fps: float, model: RigidBo
         reason = ""
     if reason:
         row.update(status="rejected", reason=reason)
+        return _finish(row)
+    near_edge = moving_mean(np.degrees(raw["pitch"]))[k_e:ic.omega_stop]
+    if np.isfinite(near_edge).any():
+        row["max_pitch_near_edge_deg"] = float(np.nanmax(near_edge))
+    if segments is not None:
+        tail = tail_kinematics(segments, body, fps, ic.t_encounter_s)
+        row.update({"tail_actuation_s": tail.actuation_s,
+                    "tail_peak_speed_deg_s": tail.peak_speed_deg_s,
+                    "pitch_before_actuation_deg": tail.pitch_before_deg,
+                    "pitch_after_actuation_deg": tail.pitch_after_deg})
     return _finish(row)
 
 

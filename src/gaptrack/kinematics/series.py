@@ -49,8 +49,9 @@ WINDOW = 4
 """Frames averaged for every metric (the paper's 4-frame average)."""
 
 
-def _gradient(values: NDArray, dt: float) -> NDArray:
-    """Central differences that never reach across a missing (NaN) frame."""
+def gradient(values: NDArray, dt: float) -> NDArray:
+    """Central differences (shape (n,) -> (n,)) that never reach across a missing (NaN)
+    frame: one-sided beside one, NaN on it and on an isolated frame."""
     values = np.asarray(values, dtype=float)
     ok = np.isfinite(values)
     prev_ok = np.r_[False, ok[:-1]] & ok
@@ -105,8 +106,9 @@ def continuous_attitude(yaw: NDArray, pitch: NDArray, roll: NDArray
     return out[0], out[1], out[2]
 
 
-def _moving_mean(values: NDArray, window: int = WINDOW) -> NDArray:
-    """Mean over frames ``k - window/2 .. k + window/2 - 1``; NaN if any is missing."""
+def moving_mean(values: NDArray, window: int = WINDOW) -> NDArray:
+    """Mean over frames ``k - window/2 .. k + window/2 - 1`` (shape (n,) -> (n,)); NaN if
+    any of them is missing (or out of range)."""
     values = np.asarray(values, dtype=float)
     out = np.full(len(values), np.nan)
     if len(values) >= window:
@@ -117,10 +119,10 @@ def _moving_mean(values: NDArray, window: int = WINDOW) -> NDArray:
 
 
 def _angle_moving_mean(angles: NDArray, window: int = WINDOW) -> NDArray:
-    """:func:`_moving_mean` of angles (radians): the angle of the mean of ``exp(i angle)``,
+    """:func:`moving_mean` of angles (radians): the angle of the mean of ``exp(i angle)``,
     in (-pi, pi]."""
-    return _wrap(np.arctan2(_moving_mean(np.sin(angles), window),
-                            _moving_mean(np.cos(angles), window)))
+    return _wrap(np.arctan2(moving_mean(np.sin(angles), window),
+                            moving_mean(np.cos(angles), window)))
 
 
 def raw_series(body: pd.DataFrame, fps: float) -> dict[str, NDArray]:
@@ -131,11 +133,11 @@ def raw_series(body: pd.DataFrame, fps: float) -> dict[str, NDArray]:
     """
     dt = 1.0 / fps
     com = body[["com_x_m", "com_y_m", "com_z_m"]].to_numpy(dtype=float)
-    vx, vy, vz = (_gradient(com[:, k], dt) for k in range(3))
+    vx, vy, vz = (gradient(com[:, k], dt) for k in range(3))
     yaw, pitch, roll = continuous_attitude(
         *np.radians(body[["yaw_deg", "pitch_deg", "roll_deg"]].to_numpy(dtype=float).T))
     return {"vx": vx, "vy": vy, "vz": vz, "speed": np.hypot(vx, vy),
-            "heading": np.arctan2(vy, vx), "pitch": pitch, "omega": _gradient(pitch, dt),
+            "heading": np.arctan2(vy, vx), "pitch": pitch, "omega": gradient(pitch, dt),
             "yaw": yaw, "roll": roll, "com_x": com[:, 0], "com_z": com[:, 2],
             "head_x": body["head_x_m"].to_numpy(dtype=float),
             "head_z": body["head_z_m"].to_numpy(dtype=float)}
@@ -148,12 +150,12 @@ def kinematics(body: pd.DataFrame, fps: float) -> pd.DataFrame:
     cols = {name: np.degrees(_angle_moving_mean(raw[key])) for name, key in angles.items()}
     cols |= {
         "frame": body["frame"].to_numpy(), "time_s": body["time_s"].to_numpy(),
-        "speed_m_s": _moving_mean(raw["speed"]), "vertical_speed_m_s": _moving_mean(raw["vz"]),
-        "pitch_deg": _moving_mean(np.degrees(raw["pitch"])),
-        "pitch_rate_deg_s": _moving_mean(np.degrees(raw["omega"])),
+        "speed_m_s": moving_mean(raw["speed"]), "vertical_speed_m_s": moving_mean(raw["vz"]),
+        "pitch_deg": moving_mean(np.degrees(raw["pitch"])),
+        "pitch_rate_deg_s": moving_mean(np.degrees(raw["omega"])),
     }
     for name in ("com_x", "com_z", "head_x", "head_z"):
-        cols[f"{name}_m"] = _moving_mean(raw[name])
+        cols[f"{name}_m"] = moving_mean(raw[name])
     return pd.DataFrame(cols)[KINEMATICS.names]
 
 
