@@ -132,3 +132,53 @@ def test_grip_failure_is_a_bridged_head_and_a_fall():
     row = _classify(ANIMAL, slip, spec.gap_length_m)
     assert row.head_bridged and not row.traversed
     assert row.grip_failure and row.outcome == "fell"
+
+
+def _tail_segments(n: int, t0: float, sd: float, seed: int) -> pd.DataFrame:
+    """A servo swing from 100 to 55 deg at ``t0`` (30 ms at constant acceleration up to
+    315 deg/s, then an abrupt stop), with angle noise ``sd`` deg."""
+    t = np.arange(n) / FPS
+    u = np.maximum(t - t0, 0.0)
+    moved = np.where(u < 0.03, 0.5 * 315.0 / 0.03 * u ** 2, 0.5 * 315.0 * 0.03 + 315.0 * (u - 0.03))
+    angle = 100.0 - np.minimum(moved, 45.0) + np.random.default_rng(seed).normal(0.0, sd, n)
+    return pd.DataFrame({"frame": np.arange(n), "time_s": t, "segment": "tail",
+                         "angle_deg": angle})
+
+
+def test_tail_columns_and_max_pitch_near_the_edge():
+    spec = TrialSpec(0.8 * ROBOT.body.length_m, ROBOT.speed_m_s, np.radians(3), n_frames=300,
+                     encounter_fraction=0.6)
+    motion, body = _truth(ROBOT, spec)
+    t0 = motion.t_encounter - 0.140
+    row = _classify(ROBOT, body, spec.gap_length_m,
+                    segments=_tail_segments(len(body), t0, 0.1, seed=4))
+    assert row.status == "ok"
+    assert row.tail_actuation_s + row.t_encounter_s == pytest.approx(t0, abs=2e-3)
+    assert row.tail_peak_speed_deg_s == pytest.approx(315.0, rel=0.05)
+    # 4-frame means (frames k-2 .. k+1) by pandas, independently of gaptrack's series
+    pitch4 = body.pitch_deg.rolling(4).mean().shift(-1).to_numpy()
+    k0 = int(np.floor(t0 * FPS))  # last frame before the onset: frames k0-3 .. k0
+    exact = _classify(ROBOT, body, spec.gap_length_m,
+                      segments=_tail_segments(len(body), t0, 0.0, seed=4))
+    assert exact.tail_actuation_s + exact.t_encounter_s == pytest.approx(t0, abs=1e-6)
+    assert exact.tail_actuation_s == pytest.approx(-0.140, abs=1e-4)  # t_encounter_s's error
+    assert exact.pitch_before_actuation_deg == pytest.approx(pitch4[k0 - 1], abs=1e-9)
+    stop = t0 + 0.03 + (45.0 - 0.5 * 315.0 * 0.03) / 315.0
+    k1 = int(np.ceil(stop * FPS))  # first frame after the stop: frames k1 .. k1+3
+    assert exact.pitch_after_actuation_deg == pytest.approx(pitch4[k1 + 2], abs=1e-9)
+    assert exact.pitch_after_actuation_deg != pytest.approx(pitch4[k1 + 1], abs=1e-3)
+    k_e = row.encounter_frame
+    k_c = int(np.argmax(body.com_x_m.to_numpy() >= 0))
+    assert row.max_pitch_near_edge_deg == pytest.approx(np.max(pitch4[k_e:k_c]), abs=1e-9)
+    # without a segments table: no tail columns, the pitch still
+    plain = _classify(ROBOT, body, spec.gap_length_m)
+    assert np.isnan([plain.tail_actuation_s, plain.tail_peak_speed_deg_s,
+                     plain.pitch_before_actuation_deg, plain.pitch_after_actuation_deg]).all()
+    assert plain.max_pitch_near_edge_deg == row.max_pitch_near_edge_deg
+    # a rejected trial keeps NaN
+    wall = body.copy()
+    wall[["com_y_m", "head_y_m"]] += 0.5
+    rejected = _classify(ROBOT, wall, spec.gap_length_m,
+                         segments=_tail_segments(len(body), t0, 0.1, seed=4))
+    assert rejected.status == "rejected"
+    assert np.isnan([rejected.tail_actuation_s, rejected.max_pitch_near_edge_deg]).all()
