@@ -149,7 +149,7 @@ def test_tail_columns_and_max_pitch_near_the_edge():
     spec = TrialSpec(0.8 * ROBOT.body.length_m, ROBOT.speed_m_s, np.radians(3), n_frames=300,
                      encounter_fraction=0.6)
     motion, body = _truth(ROBOT, spec)
-    t0 = motion.t_encounter - 0.140
+    t0 = motion.t_encounter - 0.1403  # between frames
     row = _classify(ROBOT, body, spec.gap_length_m,
                     segments=_tail_segments(len(body), t0, 0.1, seed=4))
     assert row.status == "ok"
@@ -161,7 +161,7 @@ def test_tail_columns_and_max_pitch_near_the_edge():
     exact = _classify(ROBOT, body, spec.gap_length_m,
                       segments=_tail_segments(len(body), t0, 0.0, seed=4))
     assert exact.tail_actuation_s + exact.t_encounter_s == pytest.approx(t0, abs=1e-6)
-    assert exact.tail_actuation_s == pytest.approx(-0.140, abs=1e-4)  # t_encounter_s's error
+    assert exact.tail_actuation_s == pytest.approx(-0.1403, abs=1e-4)  # t_encounter_s's error
     assert exact.pitch_before_actuation_deg == pytest.approx(pitch4[k0 - 1], abs=1e-9)
     stop = t0 + 0.03 + (45.0 - 0.5 * 315.0 * 0.03) / 315.0
     k1 = int(np.ceil(stop * FPS))  # first frame after the stop: frames k1 .. k1+3
