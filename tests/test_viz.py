@@ -20,6 +20,7 @@ from rerun.chunk import RrdReader
 from gaptrack.config import load_config
 from gaptrack.errors import InputError
 from gaptrack.geometry import Camera
+from gaptrack.geometry.rotations import euler_to_matrix
 from gaptrack.io.cameras import read_cameras
 from gaptrack.io.media import VideoWriter, iter_frames
 from gaptrack.reconstruct.run import reconstruct_trial
@@ -325,3 +326,81 @@ def test_a_camera_left_out_of_the_calibration_keeps_its_video(trial, tmp_path):
     assert "/videos/lateral" in static
     assert not any(k.startswith("/world/cameras/lateral") for k in [*temporal, *static])
     assert "/world/cameras/dorsal1/video" in static
+
+
+class _BodyWithTail:
+    """A stand-in for a body config with hinged segments (``RigidBody.segments``)."""
+
+    def __init__(self, body, segments):
+        self._body, self.segments = body, segments
+
+    def __getattr__(self, name):
+        return getattr(self._body, name)
+
+
+def _tail_config(cfg):
+    from types import SimpleNamespace
+
+    from gaptrack.tags.placement import TagPlacement
+
+    tip = TagPlacement(404, 0.004, np.eye(3), np.array([-0.03, 0.0, 0.0]))
+    tail = SimpleNamespace(name="tail", hinge=np.array([-0.02, 0.0, 0.004]),
+                           rotation="sagittal", tags=(tip,))
+    return dataclasses.replace(cfg, body=_BodyWithTail(cfg.body, (tail,))), tail
+
+
+def _tail_table(n: int) -> pd.DataFrame:
+    angle = np.linspace(100.0, 55.0, n)
+    angle[3] = np.nan  # not posed in frame 3
+    return pd.DataFrame({"frame": np.arange(n), "time_s": np.arange(n) / 500.0,
+                         "segment": "tail", "angle_deg": angle})
+
+
+def test_the_tail_is_drawn_from_its_hinge_and_its_angle_plotted(trial, tmp_path):
+    cfg, tail = _tail_config(trial["cfg"])
+    table = _tail_table(N_FRAMES)
+    path = write_recording(tmp_path / "tail.rrd", cameras=trial["cameras"], config=cfg,
+                           videos={}, result=trial["result"], trial_name="tail",
+                           segments=table)
+    temporal, _ = _chunks(path)
+    strips = temporal["/world/segments/tail"]["LineStrips3D:strips"].to_pylist()
+    assert len(strips) == N_FRAMES
+    body = trial["result"].body
+    for k, frame_strips in enumerate(strips):
+        posed = np.isfinite(body.loc[k, ["com_x_m", "yaw_deg"]].astype(float)).all()
+        if k == 3 or not posed:
+            assert frame_strips == []
+            continue
+        hinge, tip = np.array(frame_strips[0])
+        R = euler_to_matrix(*np.radians(body.loc[k, ["yaw_deg", "pitch_deg", "roll_deg"]]
+                                        .to_numpy(float)))
+        com = body.loc[k, ["com_x_m", "com_y_m", "com_z_m"]].to_numpy(float)
+        a = np.radians(table.angle_deg[k])  # Ry(a) turns the backward -x to (-cos a, 0, sin a)
+        tip_body = tail.hinge + 0.03 * np.array([-np.cos(a), 0.0, np.sin(a)])
+        np.testing.assert_allclose(hinge, com + R @ tail.hinge, atol=1e-6)
+        np.testing.assert_allclose(tip, com + R @ tip_body, atol=1e-6)
+    assert sum(bool(s) for s in strips) >= 10
+    angles = np.concatenate(temporal["/plots/segments/tail"]["Scalars:scalars"].to_pylist())
+    np.testing.assert_allclose(angles, table.angle_deg.dropna())
+
+
+def test_a_segments_table_beside_the_recording_is_found(trial, tmp_path):
+    from gaptrack.io.tables import SEGMENTS, write_table
+
+    cfg, _ = _tail_config(trial["cfg"])
+    table = _tail_table(N_FRAMES)
+    for name, value in (("lateral_deg", 0.0), ("twist_deg", 0.0),
+                        ("angular_velocity_deg_s", 0.0), ("reproj_rms_px", 0.1),
+                        ("sd_angle_deg", 0.1)):
+        table[name] = value
+    table["n_tags"] = table["n_cameras"] = 1
+    write_table(table[SEGMENTS.names], tmp_path / "segments.parquet", SEGMENTS)
+    path = write_recording(tmp_path / "recording.rrd", cameras=trial["cameras"], config=cfg,
+                           videos={}, result=trial["result"], trial_name="t")
+    temporal, _ = _chunks(path)
+    assert temporal["/world/segments/tail"].num_rows == N_FRAMES
+    # a body without segments draws none, whatever the table holds
+    plain = write_recording(tmp_path / "plain.rrd", cameras=trial["cameras"],
+                            config=trial["cfg"], videos={}, result=trial["result"],
+                            trial_name="t", segments=table)
+    assert not any(k.startswith("/world/segments") for k in _chunks(plain)[0])

@@ -37,9 +37,10 @@ from scipy.spatial.transform import Rotation
 from gaptrack.config import PipelineConfig
 from gaptrack.errors import InputError
 from gaptrack.geometry.camera import Camera
-from gaptrack.geometry.rotations import euler_to_matrix
+from gaptrack.geometry.rotations import euler_to_matrix, rotation_about
 from gaptrack.io.atomic import atomic_path
 from gaptrack.io.media import FRAME_STORES, MediaInfo, VideoWriter, iter_frames, probe
+from gaptrack.io.tables import SEGMENTS, read_table
 from gaptrack.kinematics.series import continuous_attitude
 
 APPLICATION_ID = "gaptrack"
@@ -55,6 +56,7 @@ REPROJECTION_COLOUR = (255, 0, 255)
 COM_COLOUR = (30, 120, 255)
 HEAD_COLOUR = (255, 60, 60)
 TEMPLATE_COLOUR = (255, 200, 0)
+SEGMENT_COLOUR = (40, 200, 200)
 
 # entity under plots/ -> (label, colour, column of the kinematics table)
 SERIES = {
@@ -255,7 +257,7 @@ def _log_detections(rec: rr.RecordingStream, camera: str, detections: pd.DataFra
     corners = det[[f"{a}{i}" for i in range(4) for a in "uv"]].to_numpy(float)
     strips = _strips_closed(corners.reshape(-1, 4, 2) + HALF_PIXEL)
     ids = det.tag_id.to_numpy(np.int64)
-    colours = np.where(np.isin(ids, config.body.tag_ids)[:, None],
+    colours = np.where(np.isin(ids, list(_tag_sizes(config)))[:, None],
                        np.array(BODY_TAG_COLOUR), np.array(OTHER_TAG_COLOUR)).astype(np.uint8)
     columns = rr.LineStrips2D.columns(strips=strips, labels=[str(i) for i in ids],
                                       colors=colours, radii=[-1.5] * len(ids))
@@ -338,13 +340,22 @@ def _log_body(rec: rr.RecordingStream, config: PipelineConfig, frames: NDArray, 
                     static=True)
 
 
+def _tag_sizes(config: PipelineConfig) -> dict[int, float]:
+    """Edge length (m) of every tag the body carries, on the body or on its segments."""
+    tags = [*config.body.tags, *(t for segment in getattr(config.body, "segments", ())
+                                 for t in segment.tags)]
+    return {int(t.tag_id): float(t.size_m) for t in tags}
+
+
 def _log_tags(rec: rr.RecordingStream, poses: pd.DataFrame, config: PipelineConfig,
               frames: NDArray) -> None:
     """Every tag's own pose (from the poses table) as a thin square."""
     ok = (poses.n_cameras > 0) & np.isfinite(poses[["x_m", "y_m", "z_m"]]).all(axis=1)
     ok &= (poses.frame >= 0) & (poses.frame < len(frames))
     tags = poses[ok].sort_values("frame", kind="stable")
-    size = np.array([config.body.tag(int(i)).size_m for i in tags.tag_id])
+    sizes = _tag_sizes(config)
+    tags = tags[tags.tag_id.isin(list(sizes))]
+    size = np.array([sizes[int(i)] for i in tags.tag_id])
     R = euler_to_matrix(np.radians(tags.yaw_deg.to_numpy(float)),
                         np.radians(tags.pitch_deg.to_numpy(float)),
                         np.radians(tags.roll_deg.to_numpy(float)))
@@ -355,6 +366,79 @@ def _log_tags(rec: rr.RecordingStream, poses: pd.DataFrame, config: PipelineConf
                                  labels=[str(i) for i in tags.tag_id])
     rec.send_columns("world/tags", indexes=_time_index(frames, config.fps),
                      columns=columns.partition(_lengths(tags.frame.to_numpy(), len(frames))))
+
+
+def segment_length(segment: Any, body_length_m: float) -> float:
+    """Length (m) drawn for a hinged segment: the distance from its hinge to its furthest
+    tag centre, or a quarter of the body length for a segment without tags."""
+    centres = [np.asarray(t.centre, dtype=float) for t in getattr(segment, "tags", ())]
+    return max((float(np.linalg.norm(c)) for c in centres), default=0.25 * body_length_m)
+
+
+def segment_rotations(angle_deg: NDArray, lateral_deg: NDArray, twist_deg: NDArray
+                      ) -> NDArray[np.float64]:
+    """Segment-to-body rotations ``Rz(lateral) @ Ry(angle) @ Rx(twist)`` (n, 3, 3) from the
+    segments table's angles (n,) (docs/kinematics.md: a positive angle lifts a segment
+    pointing backwards)."""
+    return (rotation_about("z", np.radians(lateral_deg))
+            @ rotation_about("y", np.radians(angle_deg))
+            @ rotation_about("x", np.radians(twist_deg)))
+
+
+def segment_lines(segment: Any, table: pd.DataFrame, frames: NDArray, R: NDArray, com: NDArray,
+                  body_length_m: float) -> NDArray[np.float64]:
+    """Hinge and tip of a segment in the track frame per trial frame, (n, 2, 3), NaN where
+    the body or the segment was not posed. ``table`` holds the segment's rows of a
+    ``segments`` table; its zero pose points along the body's -x from the hinge."""
+    def column(name: str, default: float) -> NDArray:
+        if name not in table:
+            return np.full(len(frames), default)
+        values = pd.Series(table[name].to_numpy(float), index=table["frame"].to_numpy(np.int64))
+        return values[~values.index.duplicated()].reindex(frames).to_numpy(float)
+
+    angle = column("angle_deg", np.nan)
+    sagittal = getattr(segment, "rotation", "sagittal") == "sagittal"
+    lateral = np.zeros(len(frames)) if sagittal else np.nan_to_num(column("lateral_deg", 0.0))
+    twist = np.zeros(len(frames)) if sagittal else np.nan_to_num(column("twist_deg", 0.0))
+    hinge = np.asarray(segment.hinge, dtype=float)
+    tip = hinge + segment_rotations(angle, lateral, twist) @ np.array(
+        [-segment_length(segment, body_length_m), 0.0, 0.0])            # (n, 3), body frame
+    ends = np.stack([np.broadcast_to(hinge, tip.shape), tip], axis=1)    # (n, 2, 3)
+    return np.einsum("fij,fkj->fki", R, ends) + com[:, None, :]
+
+
+def _log_segments(rec: rr.RecordingStream, config: PipelineConfig, frames: NDArray,
+                  R: NDArray, com: NDArray, segments: pd.DataFrame) -> None:
+    """Each hinged segment of the body as a line from its hinge, and its angle plotted."""
+    b = config.body.template.length_m
+    for segment in getattr(config.body, "segments", ()):
+        table = segments[segments["segment"] == segment.name]
+        if table.empty:
+            continue
+        part = rr.escape_entity_path_part(segment.name)
+        lines = segment_lines(segment, table, frames, R, com, b)
+        shown = np.isfinite(lines).all(axis=(1, 2))
+        n = int(shown.sum())
+        columns = rr.LineStrips3D.columns(strips=lines[shown], colors=[SEGMENT_COLOUR] * n,
+                                          radii=[0.01 * b] * n, labels=[segment.name] * n)
+        rec.send_columns(f"world/segments/{part}", indexes=_time_index(frames, config.fps),
+                         columns=columns.partition(shown.astype(np.int64)))
+        entity = f"plots/segments/{part}"
+        rec.log(entity, rr.SeriesLines(colors=[SEGMENT_COLOUR], widths=[1.5],
+                                       names=[f"{segment.name} angle (deg)"]), static=True)
+        angle = table["angle_deg"].to_numpy(float)
+        keep = np.isfinite(angle)
+        rec.send_columns(entity, indexes=_time_index(table["frame"].to_numpy(np.int64)[keep],
+                                                     config.fps),
+                         columns=rr.Scalars.columns(scalars=angle[keep]))
+
+
+def segment_names(config: PipelineConfig, segments: pd.DataFrame | None) -> list[str]:
+    """Names of the body's segments that have rows in ``segments`` (in config order)."""
+    if segments is None or segments.empty:
+        return []
+    present = set(segments["segment"])
+    return [s.name for s in getattr(config.body, "segments", ()) if s.name in present]
 
 
 def finite_difference_kinematics(body: pd.DataFrame) -> pd.DataFrame:
@@ -413,17 +497,21 @@ def _info_markdown(trial_name: str, trial_info: Mapping[str, Any] | None,
 
 def trial_blueprint(camera_names: Sequence[str], *,
                     eye: tuple[ArrayLike, ArrayLike] | None = None,
-                    uncalibrated: Sequence[str] = ()) -> rrb.Blueprint:
+                    uncalibrated: Sequence[str] = (),
+                    segments: Sequence[str] = ()) -> rrb.Blueprint:
     """The default layout: 3-D track and plots on the left, one image per camera right.
 
     ``eye`` is the 3-D view's initial ``(position, look_target)`` in the track frame;
-    ``uncalibrated`` cameras' videos (``videos/<camera>``) follow the calibrated ones.
+    ``uncalibrated`` cameras' videos (``videos/<camera>``) follow the calibrated ones;
+    each of ``segments`` (hinged body segments) gets a plot of its angle.
     """
     hidden = [f"- /world/cameras/{c}/video" for c in camera_names]
     controls = None if eye is None else rrb.EyeControls3D(
         kind=rrb.Eye3DKind.Orbital, position=eye[0], look_target=eye[1], eye_up=(0, 0, 1))
     plots = [rrb.TimeSeriesView(origin=f"plots/{name}", name=label)
              for name, (label, _, _) in SERIES.items()]
+    plots += [rrb.TimeSeriesView(origin=f"plots/segments/{rr.escape_entity_path_part(name)}",
+                                 name=f"{name} angle (deg)") for name in segments]
     cameras = [rrb.Spatial2DView(origin=f"world/cameras/{c}", name=c) for c in camera_names]
     cameras += [rrb.Spatial2DView(origin=f"videos/{c}", name=f"{c} (not calibrated)")
                 for c in uncalibrated]
@@ -488,7 +576,8 @@ def write_recording(path: str | Path, *, cameras: Sequence[Camera], config: Pipe
                     gap_length_m: float | None = None,
                     kinematics: pd.DataFrame | None = None,
                     trial_info: Mapping[str, Any] | None = None,
-                    template_head_path: NDArray | None = None) -> Path:
+                    template_head_path: NDArray | None = None,
+                    segments: pd.DataFrame | None = None) -> Path:
     """Write a trial's rerun recording (``.rrd``) atomically.
 
     Parameters
@@ -512,6 +601,11 @@ def write_recording(path: str | Path, *, cameras: Sequence[Camera], config: Pipe
         frame), drawn at the measured head's median y; default: the template's path
         (:func:`gaptrack.template.model.head_path`) for the initial conditions of an
         accepted ``result.trial``.
+    segments : ``segments`` table of the body's hinged segments (``config.body.segments``,
+        e.g. the tail), drawn as a line from the hinge at the fitted angle
+        (``world/segments/<name>``) with the angle plotted (``plots/segments/<name>``);
+        default ``result.segments`` if it has one, else the ``segments.parquet`` beside
+        ``path`` (the trial folder) if there is one.
 
     Returns
     -------
@@ -543,6 +637,11 @@ def write_recording(path: str | Path, *, cameras: Sequence[Camera], config: Pipe
         kinematics = getattr(result, "kinematics", None)
     if trial_info is None and getattr(result, "trial", None) is not None and len(result.trial):
         trial_info = result.trial.iloc[0].to_dict()
+    if segments is None:
+        segments = getattr(result, "segments", None)
+    if segments is None and (path.parent / "segments.parquet").exists():
+        segments = read_table(path.parent / "segments.parquet", SEGMENTS)
+    shown_segments = segment_names(config, segments)
 
     def log(rec: rr.RecordingStream, work: Path) -> None:
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
@@ -559,6 +658,8 @@ def write_recording(path: str | Path, *, cameras: Sequence[Camera], config: Pipe
                        entity=f"videos/{name}")
         _log_body(rec, config, frames, R, com, head, valid)
         _log_tags(rec, result.poses, config, frames)
+        if shown_segments:
+            _log_segments(rec, config, frames, R, com, segments)
         if template_head_path is not None and len(template_head_path) >= 2:
             y = float(np.nanmedian(head[:, 1])) if valid.any() else 0.0
             xyz = np.column_stack([template_head_path[:, 0],
@@ -575,7 +676,7 @@ def write_recording(path: str | Path, *, cameras: Sequence[Camera], config: Pipe
     top = max([camera_in_track(c, config)[1][2] for c in cameras] + [0.0])
     blueprint = trial_blueprint([c.name for c in cameras],
                                 eye=default_eye(config, gap_length_m, top),
-                                uncalibrated=uncalibrated)
+                                uncalibrated=uncalibrated, segments=shown_segments)
     return _save(path, blueprint, trial_name, log)
 
 
