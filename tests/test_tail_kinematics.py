@@ -140,3 +140,31 @@ def test_helpers():
     values[10] = np.nan
     slope = local_slope(T, values, 5)
     np.testing.assert_allclose(slope[2:-2], 2.0, rtol=1e-9)
+
+
+def test_a_misread_frame_before_the_onset_is_left_out_of_the_fit():
+    """An 8 deg outlier 3 frames before the onset shifts a plain fit by 3-4 ms."""
+    rng = np.random.default_rng(0)
+    errors = []
+    for _ in range(10):
+        t0 = 0.2 + rng.uniform(0.0, 1.0) / FPS
+        angle = ramp_swing(t0) + rng.normal(0.0, 0.1, N)
+        angle[int(t0 * FPS) - 3] += 8.0
+        errors.append(tail_kinematics(segments(angle), body(), FPS, 0.0).onset_s - t0)
+    assert np.abs(errors).max() < 1.5e-3
+
+
+def test_sd_angle_weights_the_fit():
+    """Every third frame ten times noisier (one tag seen): weighting by sd_angle_deg
+    brings the onset error from about 1.6 ms RMS to about 0.4 ms."""
+    rng = np.random.default_rng(1)
+    sd = np.where(np.arange(N) % 3 == 0, 0.6, 0.05)
+    weighted, plain = [], []
+    for _ in range(10):
+        t0 = 0.2 + rng.uniform(0.0, 1.0) / FPS
+        table = segments(ramp_swing(t0) + rng.normal(0.0, 1.0, N) * sd).assign(sd_angle_deg=sd)
+        weighted.append(tail_kinematics(table, body(), FPS, 0.0).onset_s - t0)
+        plain.append(tail_kinematics(table.drop(columns="sd_angle_deg"), body(), FPS,
+                                     0.0).onset_s - t0)
+    assert np.sqrt(np.mean(np.square(weighted))) < 0.8e-3
+    assert np.sqrt(np.mean(np.square(weighted))) < 0.5 * np.sqrt(np.mean(np.square(plain)))

@@ -17,13 +17,17 @@ is on the trial's time base (``time_s = frame / fps``). Definitions (docs/kinema
   abrupt stop reads half the speed at the stop. ``peak_speed`` is its maximum from the
   detected swing to the stop; the **stop** is where it falls below half the peak
   (interpolated): the instant of an abrupt stop.
-* Onset: least-squares fit, to the raw angles from ``rest_s`` before the detection to
-  where the speed first reaches ``fit_reach`` of the peak, of a rest level followed by a
-  start from rest, ``a(t) = r + c u^2 + d u^3`` with ``u = max(t - t0, 0)`` (quadratic
-  start for a constant angular acceleration, cubic for a smooth, minimum-jerk one).
-  ``r, c, d`` are linear; ``t0`` is found on a grid of a tenth of a frame and refined by
-  a bounded scalar minimisation. Missing frames are left out of the fit. An onset with
-  fewer than ``min_rest_frames`` tracked frames before it was not observed: NaN.
+* Onset: least-squares fit, to the raw angles from ``rest_s`` before the swing left its
+  rest level (its moving median back within 3 noise s.d.) until it covered ``fit_reach``
+  of the swing, of a rest level followed by a start from rest at constant angular
+  acceleration up to a constant speed: ``a(t) = r + c q(t - t0)``, ``q(u) = u^2`` until
+  the ramp ends at ``u = T``, ``T (2 u - T)`` after (``u = max(t - t0, 0)``). ``r, c`` are
+  linear (``c`` must turn the angle the swing's way); ``t0, T`` are found on a grid (a
+  tenth of a frame, one frame) and refined by Nelder-Mead. Frames are weighted by
+  ``1 / sd_angle_deg^2`` when the table gives it; frames more than 5 robust s.d. off the
+  fit (a misread tag) are left out of a second fit; missing frames are left out. An
+  onset with fewer than ``min_rest_frames`` tracked frames before it was not observed:
+  NaN.
 * Body pitch (the kinematics' 4-frame mean, frames ``k-2 .. k+1``): *before* is the
   mean over the 4 frames ending with the last frame at or before the onset; *after* is
   the mean over the 4 frames starting with the first frame at or after the stop.
@@ -44,6 +48,7 @@ from gaptrack.kinematics.series import WINDOW, moving_mean, raw_series
 _MAD_TO_SD = 1.4826
 _MEDIAN_FRAMES = 7
 _GRID_STEPS_PER_FRAME = 10
+_OUTLIER_SD = 5.0
 
 
 @dataclass(frozen=True)
@@ -121,49 +126,84 @@ def local_slope(t: NDArray, values: NDArray, frames: int) -> NDArray:
     return slope
 
 
-def _onset_sse(t0: NDArray, ramp_s: NDArray, t: NDArray, a: NDArray, direction: int
-               ) -> NDArray:
-    """Residual sum of squares of the least-squares ``r + c q(t - t0)`` fitted to ``a``
-    (shape (N,)) for every onset ``t0`` (shape (G,)) and ramp duration ``ramp_s`` (shape
-    (H,)): ``q(u) = u^2`` up to the ramp's end, ``ramp (2 u - ramp)`` after it (a start
-    from rest at constant angular acceleration up to a constant speed); ``r, c`` are
-    linear, and a ``c`` against ``direction`` is infeasible (inf). Returns (G, H)."""
-    u = np.maximum(t - t0[:, None], 0.0)[:, None, :]                    # (G, 1, N)
-    ramp = ramp_s[None, :, None]                                         # (1, H, 1)
-    q = np.where(u < ramp, u ** 2, ramp * (2 * u - ramp))                # (G, H, N)
-    q_c = q - q.mean(axis=-1, keepdims=True)
-    a_c = a - a.mean()
+def _ramp(t0: NDArray, ramp_s: NDArray, t: NDArray) -> NDArray:
+    """``q(t - t0)`` for every onset ``t0`` (G,) and ramp duration ``ramp_s`` (H,) at the
+    times ``t`` (N,): ``u^2`` up to the ramp's end, ``ramp (2 u - ramp)`` after it, with
+    ``u = max(t - t0, 0)`` (a start from rest at constant angular acceleration up to a
+    constant speed). Returns (G, H, N)."""
+    u = np.maximum(t - t0[:, None], 0.0)[:, None, :]
+    ramp = ramp_s[None, :, None]
+    return np.where(u < ramp, u ** 2, ramp * (2 * u - ramp))
+
+
+def _ramp_fit(q: NDArray, a: NDArray, w: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+    """Weighted least squares of ``r + c q`` to ``a`` (N,) with weights ``w`` (N,) for
+    every basis in ``q`` (..., N): ``r``, ``c`` and the weighted residual sum of squares."""
+    sw = w.sum()
+    q_mean, a_mean = (q @ w) / sw, (a @ w) / sw
+    q_c, a_c = q - q_mean[..., None], a - a_mean
     with np.errstate(divide="ignore", invalid="ignore"):
-        c = (q_c @ a_c) / (q_c ** 2).sum(axis=-1)
-    sse = (a_c ** 2).sum() - c * (q_c @ a_c)
+        c = ((q_c * a_c) @ w) / ((q_c ** 2) @ w)
+    sse = (a_c ** 2) @ w - c * ((q_c * a_c) @ w)
+    return a_mean - c * q_mean, c, sse
+
+
+def _onset_sse(t0: NDArray, ramp_s: NDArray, t: NDArray, a: NDArray, w: NDArray,
+               direction: int) -> NDArray:
+    """Weighted residual sum of squares of the best ``r + c q(t - t0)`` (:func:`_ramp`)
+    for every onset ``t0`` (G,) and ramp duration ``ramp_s`` (H,); a ``c`` turning the
+    angle against ``direction`` is infeasible (inf). Returns (G, H)."""
+    _, c, sse = _ramp_fit(_ramp(t0, ramp_s, t), a, w)
     return np.where(np.isfinite(c) & (direction * c >= 0), sse, np.inf)
 
 
-def fit_onset(t: NDArray, angle_deg: NDArray, lo_s: float, hi_s: float, dt: float,
-              direction: int) -> float:
-    """Least-squares onset time (s) in ``[lo_s, hi_s]`` of a start from rest along
-    ``direction`` in ``angle_deg`` over ``t`` (shape (N,), tracked frames only): a grid
-    of a tenth of a frame in the onset and a frame in the ramp duration (up to the
-    window's length, where the model is a pure quadratic start), refined by Nelder-Mead
-    (module docstring)."""
+def _fit_once(t: NDArray, a: NDArray, w: NDArray, lo_s: float, hi_s: float, dt: float,
+              direction: int) -> tuple[float, float]:
+    """Onset and ramp duration (s) of the least-squares fit: a grid of a tenth of a frame
+    in the onset and a frame in the ramp (up to the window's length: a pure quadratic
+    start), refined by Nelder-Mead. NaN when no fit turns the angle the swing's way."""
     grid = np.arange(lo_s, hi_s, dt / _GRID_STEPS_PER_FRAME)
     ramps = np.arange(1, len(t) + 1) * dt
-    sse = _onset_sse(grid, ramps, t, angle_deg, direction)
+    sse = _onset_sse(grid, ramps, t, a, w, direction)
     g, h = np.unravel_index(int(np.argmin(sse)), sse.shape)
     if not np.isfinite(sse[g, h]):
-        return float("nan")
+        return float("nan"), float("nan")
 
     def cost(x: NDArray) -> float:
         if not (lo_s <= x[0] <= hi_s and x[1] > 0):
             return float("inf")
-        return float(_onset_sse(x[:1], x[1:], t, angle_deg, direction)[0, 0])
+        return float(_onset_sse(x[:1], x[1:], t, a, w, direction)[0, 0])
 
-    best = minimize(cost, np.array([grid[g], ramps[h]]), method="Nelder-Mead",
+    start = np.array([grid[g], ramps[h]])
+    best = minimize(cost, start, method="Nelder-Mead",
                     options={"xatol": 1e-4 * dt, "fatol": 1e-12,
-                             "initial_simplex": [[grid[g], ramps[h]],
-                                                 [grid[g] + dt / 20, ramps[h]],
-                                                 [grid[g], ramps[h] + dt / 2]]})
-    return float(best.x[0]) if best.fun <= sse[g, h] else float(grid[g])
+                             "initial_simplex": [start, start + np.array([dt / 20, 0.0]),
+                                                 start + np.array([0.0, dt / 2])]})
+    x = best.x if best.fun <= sse[g, h] else start
+    return float(x[0]), float(x[1])
+
+
+def fit_onset(t: NDArray, angle_deg: NDArray, lo_s: float, hi_s: float, dt: float,
+              direction: int, sd_deg: NDArray | None = None) -> float:
+    """Least-squares onset time (s) in ``[lo_s, hi_s]`` of a start from rest along
+    ``direction`` in ``angle_deg`` over ``t`` (shape (N,), tracked frames only; module
+    docstring). ``sd_deg`` (N,), the angles' standard deviations, weights the fit when
+    every one is finite and positive. Frames more than 5 robust standard deviations off
+    the first fit (a misread tag) are left out of a second one."""
+    w = np.ones(len(t))
+    if sd_deg is not None and np.all(np.isfinite(sd_deg) & (sd_deg > 0)):
+        w = 1.0 / np.asarray(sd_deg, dtype=float) ** 2
+    t0, ramp = _fit_once(t, angle_deg, w, lo_s, hi_s, dt, direction)
+    if not np.isfinite(t0):
+        return t0
+    q = _ramp(np.array([t0]), np.array([ramp]), t)[0, 0]
+    r, c, _ = _ramp_fit(q, angle_deg, w)
+    z = (angle_deg - r - c * q) * np.sqrt(w)
+    scale = _MAD_TO_SD * np.median(np.abs(z - np.median(z)))
+    keep = np.abs(z) <= _OUTLIER_SD * scale
+    if keep.all() or keep.sum() < len(t) // 2:
+        return t0
+    return _fit_once(t[keep], angle_deg[keep], w[keep], lo_s, hi_s, dt, direction)[0]
 
 
 def _on_frames(table: pd.DataFrame, column: str, frames: NDArray) -> NDArray:
@@ -236,8 +276,10 @@ def tail_kinematics(segments: pd.DataFrame, body: pd.DataFrame, fps: float,
     t_fit, a_fit = t[fit][ok], angle[fit][ok]
     if t_fit.size < opts.min_rest_frames + 3:
         return NO_ACTUATION
+    sd = _on_frames(tail, "sd_angle_deg", frames)[fit][ok] if "sd_angle_deg" in tail else None
     lo_s, hi_s = t_fit[opts.min_rest_frames - 1], t_fit[-3]
-    onset_s = fit_onset(t_fit, a_fit, lo_s, hi_s, dt, direction) if hi_s > lo_s else float("nan")
+    onset_s = (fit_onset(t_fit, a_fit, lo_s, hi_s, dt, direction, sd) if hi_s > lo_s
+               else float("nan"))
     if not (np.isfinite(onset_s) and np.sum(t_fit < onset_s) >= opts.min_rest_frames):
         onset_s = float("nan")
     pitch = _body_pitch_deg(body, fps)
