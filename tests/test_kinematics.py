@@ -170,6 +170,12 @@ def test_tail_columns_and_max_pitch_near_the_edge():
     k_e = row.encounter_frame
     k_c = int(np.argmax(body.com_x_m.to_numpy() >= 0))
     assert row.max_pitch_near_edge_deg == pytest.approx(np.max(pitch4[k_e:k_c]), abs=1e-9)
+    # a frame with a high reprojection RMS is left out, as a body pose would be
+    misread = _tail_segments(len(body), t0, 0.0, seed=4).assign(reproj_rms_px=0.2)
+    k = int(t0 * FPS) + 4
+    misread.loc[k - 6:k, ["angle_deg", "reproj_rms_px"]] = [80.0, 3.0]
+    kept = _classify(ROBOT, body, spec.gap_length_m, segments=misread)
+    assert kept.tail_actuation_s + kept.t_encounter_s == pytest.approx(t0, abs=1e-4)
     # without a segments table: no tail columns, the pitch still
     plain = _classify(ROBOT, body, spec.gap_length_m)
     assert np.isnan([plain.tail_actuation_s, plain.tail_peak_speed_deg_s,

@@ -156,9 +156,9 @@ def classify_trial(body: pd.DataFrame, *, trial: str, fps: float, model: RigidBo
     ``body`` is a ``body`` table; its ``reproj_rms_px`` and ``single_camera`` columns,
     where present, tell which frames are measured. ``segments`` (a ``segments`` table)
     gives an accepted trial its tail columns (:mod:`gaptrack.kinematics.tail`; NaN without
-    a tail or its actuation); ``max_pitch_near_edge_deg`` is filled for every accepted
-    trial. Raises ConfigError for a finite gap without a positive finite ``gap_depth_m``
-    (the floor test needs it).
+    a tail or its actuation), its frames above ``max_reproj_rms_px`` left out;
+    ``max_pitch_near_edge_deg`` is filled for every accepted trial. Raises ConfigError
+    for a finite gap without a positive finite ``gap_depth_m`` (the floor test needs it).
     """
     opts = options or ClassifyOptions()
     finite_gap = bool(np.isfinite(gap_length_m))
@@ -291,6 +291,9 @@ def classify_trial(body: pd.DataFrame, *, trial: str, fps: float, model: RigidBo
     if np.isfinite(near_edge).any():
         row["max_pitch_near_edge_deg"] = float(np.nanmax(near_edge))
     if segments is not None:
+        if "reproj_rms_px" in segments:  # left out like the body's poses
+            high = segments["reproj_rms_px"].to_numpy(float) > opts.max_reproj_rms_px
+            segments = segments.assign(angle_deg=segments["angle_deg"].where(~high))
         tail = tail_kinematics(segments, body, fps, ic.t_encounter_s)
         row.update({"tail_actuation_s": tail.actuation_s,
                     "tail_peak_speed_deg_s": tail.peak_speed_deg_s,
