@@ -35,7 +35,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
 from gaptrack.config import PipelineConfig
-from gaptrack.errors import InputError
+from gaptrack.errors import ConfigError, InputError
 from gaptrack.geometry.camera import Camera
 from gaptrack.geometry.rotations import euler_to_matrix, rotation_about
 from gaptrack.io.atomic import atomic_path
@@ -354,7 +354,11 @@ def _log_tags(rec: rr.RecordingStream, poses: pd.DataFrame, config: PipelineConf
     ok &= (poses.frame >= 0) & (poses.frame < len(frames))
     tags = poses[ok].sort_values("frame", kind="stable")
     sizes = _tag_sizes(config)
-    tags = tags[tags.tag_id.isin(list(sizes))]
+    unknown = sorted(set(tags.tag_id.astype(int)) - set(sizes))
+    if unknown:
+        raise ConfigError(f"the poses table has tag(s) {unknown} that the body "
+                          f"{config.body.name!r} does not carry",
+                          hint="record with the config the trial was reconstructed with")
     size = np.array([sizes[int(i)] for i in tags.tag_id])
     R = euler_to_matrix(np.radians(tags.yaw_deg.to_numpy(float)),
                         np.radians(tags.pitch_deg.to_numpy(float)),
