@@ -16,6 +16,11 @@ stops moving forward when its head meets the far wall, and comes to rest on the 
 floor: the trial *fell* (shown once the body touches the floor or is all below the
 surface; on a cliff, once the head is). Frames that end before either outcome is shown
 leave the truth's outcome *undecided*.
+
+A body with a tail (:class:`gaptrack.synth.presets.TailSpec`) holds it at rest, or, when
+the trial actuates it, swings it back from ``lead_s`` before the encounter
+(:class:`TailProfile`); over the swing the approach pitch rises by the tail's pitch gain
+along a C1 ramp, so the template starts with the larger pitch and pitch rate.
 """
 
 from __future__ import annotations
@@ -23,11 +28,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from gaptrack.errors import ConfigError
 from gaptrack.geometry.rotations import euler_to_matrix
-from gaptrack.synth.presets import BodySpec, StudioPreset
+from gaptrack.synth.presets import BodySpec, StudioPreset, TailSpec
 from gaptrack.template.model import FALL_MODES, G, pitch_acceleration, support_loss
 
 PHASES = ("approach", "support-loss", "free-fall", "recovered", "landed")
@@ -65,6 +70,11 @@ class TrialSpec:
         Free-fall start of the template (see gaptrack.template).
     recovery_s : float
         Time constant of the posture recovery after bridging.
+    tail_actuated : bool
+        For a body with a tail: swing it before the gap (False: it rests all trial).
+    tail_lead_s, tail_peak_speed : float, optional
+        Actuation lead before the encounter (s) and peak swing speed (rad/s); default:
+        the tail's (:class:`gaptrack.synth.presets.TailSpec`).
     """
 
     gap_length_m: float
@@ -81,6 +91,9 @@ class TrialSpec:
     phase: float = 0.0
     fall: str = "paper"
     recovery_s: float = 0.03
+    tail_actuated: bool = True
+    tail_lead_s: float | None = None
+    tail_peak_speed: float | None = None
 
     def __post_init__(self) -> None:
         if not self.gap_length_m > 0:
@@ -95,6 +108,86 @@ class TrialSpec:
             raise ConfigError("trial: encounter_fraction must lie in [0.05, 0.95]")
         if self.fall not in FALL_MODES:
             raise ConfigError(f"trial: fall must be one of {FALL_MODES}")
+        if self.tail_lead_s is not None and not np.isfinite(self.tail_lead_s):
+            raise ConfigError("trial: tail_lead_s must be finite")
+        if self.tail_peak_speed is not None and not self.tail_peak_speed > 0:
+            raise ConfigError("trial: tail_peak_speed must be positive")
+
+
+@dataclass(frozen=True)
+class TailProfile:
+    """A tail's angle relative to the body over a trial (rad, rad/s, s).
+
+    At rest before ``onset_s`` (always, if ``onset_s`` is NaN: not actuated); then the
+    angle falls with constant acceleration ``peak_speed / accel_s`` for ``accel_s``,
+    at ``peak_speed`` after that, and stays at ``stop`` from the end of the swing
+    (``onset_s + swing_s``) on.
+    """
+
+    rest: float
+    stop: float
+    onset_s: float
+    peak_speed: float
+    accel_s: float
+
+    @property
+    def actuated(self) -> bool:
+        return bool(np.isfinite(self.onset_s))
+
+    @property
+    def swing_s(self) -> float:
+        """Duration of the swing from rest to stop (s)."""
+        accel_angle = 0.5 * self.peak_speed * self.accel_s
+        return self.accel_s + (self.rest - self.stop - accel_angle) / self.peak_speed
+
+    def angle(self, times: ArrayLike) -> NDArray[np.float64]:
+        """Tail angle (rad) at ``times`` (any shape)."""
+        tau = np.asarray(times, dtype=float) - self.onset_s
+        if not self.actuated:
+            return np.full(tau.shape, self.rest)
+        alpha = self.peak_speed / self.accel_s
+        cruise = self.rest - 0.5 * alpha * self.accel_s ** 2 - self.peak_speed * (
+            tau - self.accel_s)
+        return np.select([tau < 0, tau < self.accel_s, tau < self.swing_s],
+                         [self.rest, self.rest - 0.5 * alpha * tau ** 2, cruise], self.stop)
+
+    def rate(self, times: ArrayLike) -> NDArray[np.float64]:
+        """Exact time derivative of :meth:`angle` (rad/s) at ``times``."""
+        tau = np.asarray(times, dtype=float) - self.onset_s
+        if not self.actuated:
+            return np.zeros(tau.shape)
+        alpha = self.peak_speed / self.accel_s
+        return np.select([tau < 0, tau < self.accel_s, tau < self.swing_s],
+                         [0.0, -alpha * tau, -self.peak_speed], 0.0)
+
+    def pitch_ramp(self, times: ArrayLike, gain: float) -> tuple[NDArray, NDArray]:
+        """The approach pitch added over the swing and its derivative (rad, rad/s).
+
+        ``gain * s(u)`` with ``u = (t - onset) / swing_s`` clipped to [0, 1] and the C1
+        smoothstep ``s(u) = 3 u^2 - 2 u^3``; zero when not actuated.
+        """
+        t = np.asarray(times, dtype=float)
+        if not self.actuated:
+            return np.zeros(t.shape), np.zeros(t.shape)
+        u = np.clip((t - self.onset_s) / self.swing_s, 0.0, 1.0)
+        return gain * u ** 2 * (3 - 2 * u), gain * 6 * u * (1 - u) / self.swing_s
+
+
+def tail_profile(tail: TailSpec, spec: TrialSpec, t_encounter: float) -> TailProfile:
+    """The tail's profile in a trial: the tail's defaults with the trial's overrides.
+
+    Raises
+    ------
+    ConfigError
+        If the swing cannot reach its peak speed before the stop angle.
+    """
+    lead = tail.lead_s if spec.tail_lead_s is None else spec.tail_lead_s
+    peak = tail.peak_speed if spec.tail_peak_speed is None else spec.tail_peak_speed
+    if not 0.5 * peak * tail.accel_s < tail.rest - tail.stop:
+        raise ConfigError("trial: the tail reaches its stop angle before its peak speed",
+                          hint="lower tail_peak_speed, or widen the tail's swing")
+    onset = t_encounter - lead if spec.tail_actuated else float("nan")
+    return TailProfile(tail.rest, tail.stop, onset, peak, tail.accel_s)
 
 
 @dataclass(frozen=True)
@@ -112,6 +205,8 @@ class Motion:
         Index into ``PHASES``.
     head_bridged, traversed, fell : bool
         Outcomes the simulated frames show (see the module docstring).
+    tail : TailProfile or None
+        The tail's angle and angular velocity at any time (None: the body has no tail).
     """
 
     t: NDArray[np.float64]
@@ -130,6 +225,7 @@ class Motion:
     traversed: bool
     max_reach_m: float
     fell: bool
+    tail: TailProfile | None = None
 
     @property
     def outcome(self) -> str:
@@ -175,12 +271,16 @@ def simulate_motion(spec: TrialSpec, preset: StudioPreset) -> Motion:
     amp_z = bounce * spec.speed_m_s / w  # peak vertical speed = bounce * speed
     gap = spec.gap_length_m
     depth = preset.gap_depth_m
+    tail = None if body.tail is None else tail_profile(body.tail, spec, t_enc)
 
     def running(tt):
         """Approach posture: pitch, yaw, roll, posterior height and their time derivative."""
         ph = w * tt + spec.phase
         pitch = spec.beta0 + spec.pitch_amplitude * np.sin(ph + 0.7)
         omega = spec.pitch_amplitude * w * np.cos(ph + 0.7)
+        if tail is not None and tail.actuated:
+            ramp, ramp_rate = tail.pitch_ramp(tt, body.tail.pitch_gain)
+            pitch, omega = pitch + ramp, omega + ramp_rate
         yaw = spec.heading + spec.yaw_amplitude * np.sin(0.5 * ph)
         roll = spec.roll_amplitude * np.sin(0.5 * ph + 0.3)
         hinge = z_hip + amp_z * np.sin(ph)
@@ -279,4 +379,4 @@ def simulate_motion(spec: TrialSpec, preset: StudioPreset) -> Motion:
     del R_end, com_end
     return Motion(t, head, yaw, pitch, roll, phase, body, t_enc, float(v0), float(pitch_e),
                   float(omega_e), float(yaw_e), bridged, traversed,
-                  float(max_reach) if not bridged else float("nan"), fell)
+                  float(max_reach) if not bridged else float("nan"), fell, tail)
