@@ -10,13 +10,13 @@ from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from gaptrack.calibration.objects import CalibrationObject
 from gaptrack.config import TrackMarker
 from gaptrack.geometry.rotations import euler_to_matrix
 from gaptrack.synth.hazards import Hazards
-from gaptrack.synth.presets import StudioPreset
+from gaptrack.synth.presets import BodySpec, StudioPreset, TagSpec
 from gaptrack.synth.render import Gloss, Quad, box_quads, tag_quad
 from gaptrack.tags.placement import TagPlacement
 
@@ -141,26 +141,71 @@ def _backdrop(reach: float, depth: float) -> Quad:
                 False)
 
 
-def body_quads(preset: StudioPreset, R: NDArray, com: NDArray, *,
-               hazards: Hazards | None = None, stride_phase: float = 0.0) -> list[Quad]:
-    """The body box, its dorsal tag and any hazard antenna at pose ``(R, com)``.
+TAG_STANDOFF_M = 5e-4
+"""How far the tail's box faces lie inside the planes of the tags stuck on them."""
 
-    ``(R, com)`` is the body-to-track pose; ``hazards`` default to the preset's. The tag
-    is the last quad, or the one before the antenna (``hazards.antenna``), whose angle
-    follows ``stride_phase`` (radians, :func:`antenna_quad`).
+
+def tag_poses(body: BodySpec, R: NDArray, com: NDArray, tail_angle: ArrayLike | None = None
+              ) -> list[tuple[TagSpec, NDArray, NDArray]]:
+    """World pose of every tag of a body: body tags first, then the tail's.
+
+    Parameters
+    ----------
+    R, com : ndarray, shapes (..., 3, 3) and (..., 3)
+        Body-to-track pose.
+    tail_angle : array_like, shape (...), optional
+        Tail angle (rad); needed when the body has a tail.
+
+    Returns
+    -------
+    list of (TagSpec, ndarray (..., 3, 3), ndarray (..., 3))
+        Each tag with its tag-to-track rotation and centre: for a tail tag
+        ``R_tag = R R_rel R_tag_in_segment`` and ``centre = com + R (hinge + R_rel p)``.
+    """
+    R, com = np.asarray(R, dtype=float), np.asarray(com, dtype=float)
+    poses = [(tag, R @ tag.R, com + R @ np.asarray(tag.position_m)) for tag in body.tags]
+    if body.tail is not None:
+        R_rel = body.tail.rotation(tail_angle)
+        hinge = np.asarray(body.tail.hinge_m)
+        for tag in body.tail.tags:
+            in_body = hinge + R_rel @ np.asarray(tag.position_m)
+            poses.append((tag, R @ R_rel @ tag.R, com + (R @ in_body[..., None])[..., 0]))
+    return poses
+
+
+def body_quads(preset: StudioPreset, R: NDArray, com: NDArray, *,
+               hazards: Hazards | None = None, stride_phase: float = 0.0,
+               tail_angle: float | None = None) -> list[Quad]:
+    """The body box, its tags, any tail and any hazard antenna at pose ``(R, com)``.
+
+    ``(R, com)`` is the body-to-track pose; ``hazards`` default to the preset's. The
+    quads are the box's six faces, the dorsal tag (index 6), the further body tags, for a
+    body with a tail (at ``tail_angle``, rad) its box and tags, and last the antenna
+    (``hazards.antenna``), whose angle follows ``stride_phase`` (radians,
+    :func:`antenna_quad`).
     """
     body = preset.body
     hz = preset.hazards if hazards is None else hazards
     albedo = body.albedo if hz.body_albedo is None else hz.body_albedo
     quads = box_quads(com, [body.length_m, body.width_m, body.thickness_m], R=R,
                       albedo=albedo, light_dir=LIGHT)
-    tag_centre = com + R @ np.asarray(body.tag_offset_m)
-    tag = _printed(tag_quad(body.tag_id, body.tag_size_m, R, tag_centre,
-                            margin_cells=hz.tag_margin_cells, shade=_shade(R[:, 2])))
-    if hz.specular > 0.0:
-        tag = replace(tag, gloss=Gloss(hz.specular * PAPER_WHITE, hz.shininess,
-                                       lamp_position(preset), np.radians(hz.bend_deg)))
-    quads.append(tag)
+    gloss = (Gloss(hz.specular * PAPER_WHITE, hz.shininess, lamp_position(preset),
+                   np.radians(hz.bend_deg)) if hz.specular > 0.0 else None)
+    tags = [_printed(tag_quad(tag.tag_id, tag.size_m, R_tag, centre,
+                              margin_cells=hz.tag_margin_cells, shade=_shade(R_tag[:, 2])))
+            for tag, R_tag, centre in tag_poses(body, R, com, tail_angle)]
+    tags = [replace(tag, gloss=gloss) for tag in tags] if gloss is not None else tags
+    n_body = len(body.tags)
+    quads.extend(tags[:n_body])
+    if body.tail is not None:
+        tail = body.tail
+        R_tail = R @ tail.rotation(tail_angle)
+        length = tail.length_m - TAG_STANDOFF_M
+        centre = com + R @ np.asarray(tail.hinge_m) + R_tail @ np.array([-length / 2, 0, 0])
+        quads.extend(box_quads(centre, [length, tail.width_m,
+                                        tail.thickness_m - 2 * TAG_STANDOFF_M],
+                               R=R_tail, albedo=albedo, light_dir=LIGHT))
+        quads.extend(tags[n_body:])
     if hz.antenna:
         quads.append(antenna_quad(preset, R, com, stride_phase))
     return quads

@@ -13,6 +13,7 @@
                                          ("png-sequence": 8 bit; "png12-sequence":
                                          16-bit PNG of 12-bit values)
     OUT/trials/<trial>/truth/{trial,body,tags,corners}.parquet
+    OUT/trials/<trial>/truth/segments.parquet  the tail's angle (bodies with a tail)
 
 Every file (and frame folder) is written atomically; existing sessions are only replaced
 with ``force``. The media format changes nothing else: the same settings and seed give
@@ -40,9 +41,16 @@ from gaptrack.io.atomic import write_atomic
 from gaptrack.io.cameras import write_cameras
 from gaptrack.io.media import VideoWriter
 from gaptrack.io.sequence import SequenceWriter
-from gaptrack.io.tables import TRUTH_BODY, TRUTH_CORNERS, TRUTH_TAGS, TRUTH_TRIAL, write_table
+from gaptrack.io.tables import (
+    TRUTH_BODY,
+    TRUTH_CORNERS,
+    TRUTH_SEGMENTS,
+    TRUTH_TAGS,
+    TRUTH_TRIAL,
+    write_table,
+)
 from gaptrack.synth.hazards import Hazards
-from gaptrack.synth.presets import BodySpec, StudioPreset
+from gaptrack.synth.presets import BodySpec, StudioPreset, TagSpec
 from gaptrack.synth.render import Quad, Renderer, finish
 from gaptrack.synth.scenes import (
     FLAT_WHITE,
@@ -50,6 +58,7 @@ from gaptrack.synth.scenes import (
     body_quads,
     calibration_object_quads,
     marker_quads,
+    tag_poses,
     track_markers,
     track_quads,
 )
@@ -193,7 +202,10 @@ class TrialRender:
         Frame times (s).
     R, com : ndarray, shapes (F, 3, 3) and (F, 3)
         Body pose at each frame time.
-    tag_centres : ndarray, shape (F, 3)
+    tail_angle : ndarray, shape (F,) or None
+        Tail angle at each frame time (rad; None: no tail).
+    tags : list of (TagSpec, ndarray (F, 3, 3), ndarray (F, 3))
+        Every tag's world pose at each frame time (:func:`gaptrack.synth.scenes.tag_poses`).
     hazards : Hazards
         The hazards rendered (the settings', else the preset's).
     """
@@ -206,7 +218,8 @@ class TrialRender:
         self.motion = simulate_motion(spec, preset)
         self.times = np.arange(spec.n_frames) / preset.fps
         self.R, self.com = self.motion.pose(self.times)
-        self.tag_centres = self.com + self.R @ np.asarray(preset.body.tag_offset_m)
+        self.tail_angle = self._tail_angle(self.times)
+        self.tags = tag_poses(preset.body, self.R, self.com, self.tail_angle)
         static = track_quads(preset, spec.gap_length_m, seed=settings.seed)
         if settings.track_markers:
             static += marker_quads(track_markers(preset), spec.gap_length_m)
@@ -214,9 +227,14 @@ class TrialRender:
                            for c in cameras]
         self._rng = np.random.default_rng(settings.seed + 1)
 
-    def _body(self, R: NDArray, com: NDArray, t: float) -> list[Quad]:
+    def _tail_angle(self, times: NDArray) -> NDArray | None:
+        return None if self.motion.tail is None else self.motion.tail.angle(times)
+
+    def _body(self, R: NDArray, com: NDArray, t: float, tail_angle: float | None
+              ) -> list[Quad]:
         phase = 2 * np.pi * self.preset.stride_hz * t + self.spec.phase
-        return body_quads(self.preset, R, com, hazards=self.hazards, stride_phase=phase)
+        return body_quads(self.preset, R, com, hazards=self.hazards, stride_phase=phase,
+                          tail_angle=tail_angle)
 
     def frames(self, bit_depth: int = 8
                ) -> Iterator[tuple[list[NDArray[np.unsignedinteger]], list[dict]]]:
@@ -226,24 +244,28 @@ class TrialRender:
         quantised to ``bit_depth`` bits). Iterate once: the sensor noise continues from
         one pass to the next.
         """
-        s, body = self.settings, self.preset.body
+        s = self.settings
         cameras = [r.camera for r in self._renderers]
         for k, t in enumerate(self.times):
             times = _shutter_times(self.motion, t, cameras, self.preset, s.max_shutter_samples)
             R_s, com_s = self.motion.pose(times)
-            dynamic = [self._body(R_s[j], com_s[j], times[j]) for j in range(len(times))]
-            at_frame = self._body(self.R[k], self.com[k], t)
+            tail_s = self._tail_angle(times)
+            dynamic = [self._body(R_s[j], com_s[j], times[j],
+                                  None if tail_s is None else tail_s[j])
+                       for j in range(len(times))]
+            at_frame = self._body(self.R[k], self.com[k], t,
+                                  None if self.tail_angle is None else self.tail_angle[k])
             images, rows = [], []
             for renderer in self._renderers:
                 images.append(finish(renderer.render(dynamic), rng=self._rng,
                                      noise_sigma=s.noise_sigma, vignetting=s.vignetting,
                                      gain=s.effective_gain, bit_depth=bit_depth,
                                      blur_sigma=self.hazards.blur_sigma_px))
-                uv = project_tag(renderer.camera, self.R[k], self.tag_centres[k],
-                                 body.tag_size_m)
-                visible = _visible(renderer, self.R[k], self.tag_centres[k], body.tag_size_m,
-                                   uv, at_frame)
-                rows.append(_corner_row(renderer.camera.name, k, body.tag_id, uv, visible))
+                for tag, R_tag, centre in self.tags:
+                    uv = project_tag(renderer.camera, R_tag[k], centre[k], tag.size_m)
+                    visible = _visible(renderer, R_tag[k], centre[k], tag.size_m, uv,
+                                       at_frame)
+                    rows.append(_corner_row(renderer.camera.name, k, tag.tag_id, uv, visible))
             yield images, rows
 
 
@@ -271,8 +293,7 @@ def render_trial(preset: StudioPreset, spec: TrialSpec, out: Path, name: str,
             corner_rows.extend(rows)
             if progress:
                 progress(name, k + 1, spec.n_frames)
-    _write_trial_truth(out / "truth", name, preset, spec, trial.motion, trial.times, trial.R,
-                       trial.com, trial.tag_centres, corner_rows, force)
+    _write_trial_truth(out / "truth", name, preset, spec, trial, corner_rows, force)
     return trial.motion
 
 
@@ -285,16 +306,34 @@ def _corner_row(camera: str, frame: int, tag_id: int, uv: NDArray, visible: bool
     return row
 
 
-def _write_trial_truth(folder: Path, name, preset, spec, motion, times, R_all, com_all,
-                       tag_centres, corner_rows, force) -> None:
-    body = preset.body
-    body_df = truth_body_frame(motion, times)
-    q = quaternion(R_all)
-    tags_df = pd.DataFrame({
-        "frame": np.arange(len(times)), "tag_id": body.tag_id, "size_m": body.tag_size_m,
-        "x_m": tag_centres[:, 0], "y_m": tag_centres[:, 1], "z_m": tag_centres[:, 2],
-        "qw": q[:, 0], "qx": q[:, 1], "qy": q[:, 2], "qz": q[:, 3],
+def truth_tags_frame(tags: Sequence[tuple[TagSpec, NDArray, NDArray]]) -> pd.DataFrame:
+    """The ``truth_tags`` table of tag poses (:attr:`TrialRender.tags`), by frame then tag."""
+    parts = []
+    for tag, R, centre in tags:
+        q = quaternion(R)
+        parts.append(pd.DataFrame({
+            "frame": np.arange(len(centre)), "tag_id": tag.tag_id, "size_m": tag.size_m,
+            "x_m": centre[:, 0], "y_m": centre[:, 1], "z_m": centre[:, 2],
+            "qw": q[:, 0], "qx": q[:, 1], "qy": q[:, 2], "qz": q[:, 3],
+        }))
+    return pd.concat(parts).sort_values("frame", kind="stable").reset_index(drop=True)
+
+
+def truth_segments_frame(motion: Motion, times: NDArray, name: str) -> pd.DataFrame:
+    """The ``truth_segments`` table of a motion's tail sampled at ``times``."""
+    return pd.DataFrame({
+        "frame": np.arange(len(times)), "time_s": times, "segment": name,
+        "angle_deg": np.degrees(motion.tail.angle(times)),
+        "angular_velocity_deg_s": np.degrees(motion.tail.rate(times)),
     })
+
+
+def _write_trial_truth(folder: Path, name: str, preset: StudioPreset, spec: TrialSpec,
+                       trial: TrialRender, corner_rows: list[dict], force: bool) -> None:
+    body, motion = preset.body, trial.motion
+    body_df = truth_body_frame(motion, trial.times)
+    tail = motion.tail
+    actuated = tail is not None and tail.actuated
     trial_df = pd.DataFrame([{
         "trial": name, "preset": preset.name, "fps": preset.fps, "n_frames": spec.n_frames,
         "gap_length_m": spec.gap_length_m, "gap_depth_m": preset.gap_depth_m,
@@ -306,12 +345,16 @@ def _write_trial_truth(folder: Path, name, preset, spec, motion, times, R_all, c
         "head_bridged": motion.head_bridged, "traversed": motion.traversed,
         "outcome": motion.outcome,
         "max_reach_m": motion.max_reach_m,
-        "tail_actuation_s": np.nan, "tail_peak_speed_deg_s": np.nan,
+        "tail_actuation_s": tail.onset_s - motion.t_encounter if actuated else np.nan,
+        "tail_peak_speed_deg_s": np.degrees(tail.peak_speed) if actuated else np.nan,
     }])
     write_table(trial_df, folder / "trial.parquet", TRUTH_TRIAL, force=force)
     write_table(body_df, folder / "body.parquet", TRUTH_BODY, force=force)
-    write_table(tags_df, folder / "tags.parquet", TRUTH_TAGS, force=force)
+    write_table(truth_tags_frame(trial.tags), folder / "tags.parquet", TRUTH_TAGS, force=force)
     write_table(pd.DataFrame(corner_rows), folder / "corners.parquet", TRUTH_CORNERS, force=force)
+    if tail is not None:
+        write_table(truth_segments_frame(motion, trial.times, body.tail.name),
+                    folder / "segments.parquet", TRUTH_SEGMENTS, force=force)
 
 
 def grid_placement(obj: CalibrationObject, preset: StudioPreset) -> Placement:
@@ -460,19 +503,40 @@ def individuals_toml(individuals: Mapping[str, BodySpec]) -> list[str]:
 
 
 def _body_lines(body: BodySpec, table: str, first: list[str]) -> list[str]:
-    """The body table ``[table]`` of a simulated body, then its ``[[table.tags]]``."""
+    """The body table ``[table]`` of a simulated body, then its ``[[table.tags]]`` and any
+    ``[[table.segments]]`` (the tail, gaptrack.body.model format)."""
     tb = body.template
     lines = [f"[{table}]", *first, f"length_m = {tb.length_m}",
              f"mass_kg = {tb.mass_kg}", f"hip_height_m = {tb.hip_height_m}"]
     if tb.inertia_kg_m2 is not None:
         lines.append(f"inertia_kg_m2 = {tb.inertia_kg_m2}")
-    head = ", ".join(f"{v}" for v in body.head_offset)
-    offset = ", ".join(f"{v}" for v in body.tag_offset_m)
-    box = ", ".join(f"{v}" for v in (body.length_m, body.width_m, body.thickness_m))
+    box = _floats((body.length_m, body.width_m, body.thickness_m))
     tags = "[[body.tags]]" if table == "body" else f"[[{table}.tags]]"
-    return [*lines, f"head_m = [{head}]", f"box_m = [{box}]", "", tags,
-            f"id = {body.tag_id}",
-            f"size_m = {body.tag_size_m}", f"position_m = [{offset}]", ""]
+    lines += [f"head_m = [{_floats(body.head_offset)}]", f"box_m = [{box}]", ""]
+    for tag in body.tags:
+        lines += [tags, *_tag_lines(tag, rotation=any(tag.rotation)), ""]
+    if body.tail is not None:
+        tail = body.tail
+        lines += [f"[[{table}.segments]]", f'name = "{tail.name}"',
+                  f"hinge_m = [{_floats(tail.hinge_m)}]", 'rotation = "sagittal"']
+        for tag in tail.tags:
+            lines += [f"[[{table}.segments.tags]]", *_tag_lines(tag, rotation=True)]
+        lines.append("")
+    return lines
+
+
+def _floats(values) -> str:
+    return ", ".join(f"{float(v)}" for v in values)
+
+
+def _tag_lines(tag: TagSpec, *, rotation: bool) -> list[str]:
+    """The keys of one ``[[...tags]]`` table; ``rotation_deg`` only with ``rotation``."""
+    lines = [f"id = {tag.tag_id}", f"size_m = {tag.size_m}",
+             f"position_m = [{_floats(tag.position_m)}]"]
+    if rotation:
+        degrees = np.round(np.degrees(tag.rotation), 9)
+        lines.append(f"rotation_deg = [{_floats(degrees + 0.0)}]")
+    return lines
 
 
 def markers_toml(markers: Sequence[TrackMarker]) -> list[str]:
