@@ -191,12 +191,17 @@ def detect(
 @reports_errors
 def simulate(
     output: Annotated[Path, typer.Option("-o", "--output", help="Session folder to write.")],
-    preset: Annotated[str, typer.Option(help="animal or robot.")] = "animal",
+    preset: Annotated[str, typer.Option(help="animal, robot or tailed-robot.")] = "animal",
     gap_length_bl: Annotated[
         list[float] | None,
         typer.Option(help="Gap length in body lengths; repeat for several trials."),
     ] = None,
     cliff: Annotated[bool, typer.Option(help="Add a trial over an infinite gap.")] = False,
+    tail: Annotated[
+        list[str] | None,
+        typer.Option(help="tailed-robot: on (actuated before the gap) or off (at rest); "
+                          "repeat for both: every gap is run once per value (default on)."),
+    ] = None,
     speed_m_s: Annotated[
         float | None, typer.Option(help="Running speed (default: the preset's).")
     ] = None,
@@ -253,15 +258,22 @@ def simulate(
         if not 0 < lateral_elevation < 90:
             raise typer.BadParameter("--lateral-elevation must lie between 0 and 90 degrees")
         studio = replace(studio, lateral_elevation_deg=lateral_elevation)
+    if tail and studio.body.tail is None:
+        raise typer.BadParameter(f"--tail: the {studio.name} preset has no tail")
+    if any(t not in ("on", "off") for t in tail or ()):
+        raise typer.BadParameter("--tail must be on or off")
     b = studio.body.length_m
     gaps = list(gap_length_bl or ([] if cliff else [0.8])) + ([float("inf")] if cliff else [])
+    tails = list(dict.fromkeys(tail or ["on"])) if studio.body.tail is not None else [None]
     speed = studio.speed_m_s if speed_m_s is None else speed_m_s
     trials = []
     for k, gap in enumerate(gaps):
         name = "cliff" if not np.isfinite(gap) else f"gap{gap:g}bl"
-        spec = TrialSpec(gap * b, speed, np.radians(pitch_deg), np.radians(heading_deg),
-                         n_frames=frames, phase=0.9 * k)
-        trials.append((f"{studio.name}-{name}", spec))
+        for choice in tails:
+            spec = TrialSpec(gap * b, speed, np.radians(pitch_deg), np.radians(heading_deg),
+                             n_frames=frames, phase=0.9 * k, tail_actuated=choice != "off")
+            suffix = "" if choice is None else f"-tail-{choice}"
+            trials.append((f"{studio.name}-{name}{suffix}", spec))
     base = studio.hazards if hazards is None else Hazards.named(hazards)
     chosen = base.override(tag_margin_cells=tag_margin, body_albedo=body_albedo,
                            white_level=white_level, blur_sigma_px=blur_sigma,
