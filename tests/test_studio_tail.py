@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from gaptrack.body.model import load_body
 from gaptrack.geometry.rotations import euler_to_matrix
 from gaptrack.io.tables import (
     TRUTH_BODY,
@@ -140,6 +141,9 @@ def test_session_config_carries_the_contracts_segment_table():
     tip = euler_to_matrix(*np.radians(CONTRACT_TAGS[424][1]))
     np.testing.assert_allclose(tip[:, 2], [-1.0, 0.0, 0.0], atol=1e-12)
     assert "segments" not in "\n".join(body_toml(ROBOT))
+    # the body without its segments is what today's body parser reads
+    rigid = load_body({k: v for k, v in body.items() if k != "segments"})
+    assert rigid.tag_ids == [2615, 1039]
     from gaptrack.calibration.objects import OBJECT_DIR, load_object
 
     obj = load_object(OBJECT_DIR / f"{TAILED_ROBOT.grid}.toml")

@@ -154,7 +154,7 @@ def tag_poses(body: BodySpec, R: NDArray, com: NDArray, tail_angle: ArrayLike | 
     R, com : ndarray, shapes (..., 3, 3) and (..., 3)
         Body-to-track pose.
     tail_angle : array_like, shape (...), optional
-        Tail angle (rad); needed when the body has a tail.
+        Tail angle (rad) of a body with a tail; default: its rest angle.
 
     Returns
     -------
@@ -165,7 +165,7 @@ def tag_poses(body: BodySpec, R: NDArray, com: NDArray, tail_angle: ArrayLike | 
     R, com = np.asarray(R, dtype=float), np.asarray(com, dtype=float)
     poses = [(tag, R @ tag.R, com + R @ np.asarray(tag.position_m)) for tag in body.tags]
     if body.tail is not None:
-        R_rel = body.tail.rotation(tail_angle)
+        R_rel = body.tail.rotation(body.tail.rest if tail_angle is None else tail_angle)
         hinge = np.asarray(body.tail.hinge_m)
         for tag in body.tail.tags:
             in_body = hinge + R_rel @ np.asarray(tag.position_m)
@@ -180,7 +180,8 @@ def body_quads(preset: StudioPreset, R: NDArray, com: NDArray, *,
 
     ``(R, com)`` is the body-to-track pose; ``hazards`` default to the preset's. The
     quads are the box's six faces, the dorsal tag (index 6), the further body tags, for a
-    body with a tail (at ``tail_angle``, rad) its box and tags, and last the antenna
+    body with a tail (at ``tail_angle``, rad; default: at rest) its box and tags, and last
+    the antenna
     (``hazards.antenna``), whose angle follows ``stride_phase`` (radians,
     :func:`antenna_quad`).
     """
@@ -199,7 +200,7 @@ def body_quads(preset: StudioPreset, R: NDArray, com: NDArray, *,
     quads.extend(tags[:n_body])
     if body.tail is not None:
         tail = body.tail
-        R_tail = R @ tail.rotation(tail_angle)
+        R_tail = R @ tail.rotation(tail.rest if tail_angle is None else tail_angle)
         length = tail.length_m - TAG_STANDOFF_M
         centre = com + R @ np.asarray(tail.hinge_m) + R_tail @ np.array([-length / 2, 0, 0])
         quads.extend(box_quads(centre, [length, tail.width_m,

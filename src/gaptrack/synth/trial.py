@@ -187,7 +187,8 @@ def tail_profile(tail: TailSpec, spec: TrialSpec, t_encounter: float) -> TailPro
         raise ConfigError("trial: the tail reaches its stop angle before its peak speed",
                           hint="lower tail_peak_speed, or widen the tail's swing")
     onset = t_encounter - lead if spec.tail_actuated else float("nan")
-    return TailProfile(tail.rest, tail.stop, onset, peak, tail.accel_s)
+    return TailProfile(float(tail.rest), float(tail.stop), float(onset), float(peak),
+                       float(tail.accel_s))
 
 
 @dataclass(frozen=True)
