@@ -181,8 +181,7 @@ def body_quads(preset: StudioPreset, R: NDArray, com: NDArray, *,
     ``(R, com)`` is the body-to-track pose; ``hazards`` default to the preset's. The
     quads are the box's six faces, the dorsal tag (index 6), the further body tags, for a
     body with a tail (at ``tail_angle``, rad; default: at rest) its box and tags, and last
-    the antenna
-    (``hazards.antenna``), whose angle follows ``stride_phase`` (radians,
+    the antenna (``hazards.antenna``), whose angle follows ``stride_phase`` (radians,
     :func:`antenna_quad`).
     """
     body = preset.body
