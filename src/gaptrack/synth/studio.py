@@ -572,8 +572,10 @@ def _session_toml(preset: StudioPreset, trials, cameras, placement: Placement,
     ]
     for name, spec in trials:
         gap = "inf" if not np.isfinite(spec.gap_length_m) else f"{spec.gap_length_m:.6f}"
+        condition = ([] if preset.body.tail is None else
+                     [f'condition = "tail {"on" if spec.tail_actuated else "off"}"'])
         lines += ["[[trial]]", f'name = "{name}"', f'folder = "trials/{name}"',
-                  f"gap_length_m = {gap}", ""]
+                  f"gap_length_m = {gap}", *condition, ""]
     return "\n".join(lines)
 
 
