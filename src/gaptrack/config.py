@@ -59,9 +59,11 @@ body: the one its ``individual`` names (``[[trial]]`` or the trials table), else
 whose tags the trial's detections show (:func:`gaptrack.reconstruct.run.identify_individual`;
 tags of no individual or of several make that trial fail with the reason, never a
 default). An individual's table takes every key of ``[body]`` it does not give; its
-``[[individuals.<name>.tags]]`` replace the default tags, and a shape key replaces the
-default shape (``box_m`` a default ``shape_points``; ``width_m``/``height_m`` a default box
-or point cloud). No two individuals may carry the same tag ID. Without individuals
+``[[individuals.<name>.tags]]`` replace the default tags, its
+``[[individuals.<name>.segments]]`` the default hinged segments (a tail), and a shape key
+replaces the default shape (``box_m`` a default ``shape_points``; ``width_m``/``height_m`` a
+default box or point cloud). No two individuals may carry the same tag ID, on the body or
+on a segment; detection looks for all of them, segment tags included. Without individuals
 ``[body]`` is the one body of every trial and ``individual`` only a label.
 
 ``session.min_tag_side_px`` is the smallest side, in pixels, a tag shows in any camera.
@@ -195,10 +197,11 @@ class PipelineConfig:
 
     @property
     def tag_ids(self) -> list[int]:
-        """Every body tag ID of the config (the body's and every individual's), sorted."""
-        ids = set(self.body.tag_ids)
+        """Every tag ID of the config's bodies (the body's and every individual's, on the
+        body and on its segments), sorted: the IDs detection looks for."""
+        ids = set(self.body.all_tag_ids)
         for body in self.individuals.values():
-            ids.update(body.tag_ids)
+            ids.update(body.all_tag_ids)
         return sorted(ids)
 
     def for_individual(self, name: str) -> PipelineConfig:
@@ -443,7 +446,7 @@ def _individuals(spec: Mapping, defaults: Mapping, src: _Source) -> dict[str, Ri
         if "box_m" in own:
             merged.pop("shape_points", None)
         body = load_body({**merged, **own, "name": name}, path=src.path, prefix=where)
-        for tag_id in body.tag_ids:
+        for tag_id in body.all_tag_ids:
             if tag_id in owner:
                 raise src.error(f"tag {tag_id} is on individuals {owner[tag_id]!r} and "
                                 f"{name!r}", f"{where}.tags",

@@ -27,9 +27,28 @@ In a pipeline TOML (``[body]`` table)::
     position_m = [0.0, 0.0, 0.004]    # tag centre in the body frame
     rotation_deg = [0.0, 0.0, 0.0]    # yaw, pitch, roll of the tag in the body frame
 
-Other keys are rejected (:data:`BODY_KEYS`, :data:`TAG_KEYS`). A session config may add
-one body per individual (``[individuals.<name>]``, :mod:`gaptrack.config`): its table
-overrides these keys of ``[body]``, which then holds the shared defaults.
+A body may carry hinged segments (a tail), each with its own tags (docs/conventions.md,
+"Hinged segments")::
+
+    [[body.segments]]
+    name = "tail"                     # unique per body
+    hinge_m = [-0.065, 0.0, 0.035]    # hinge point in the body frame
+    rotation = "sagittal"             # 1 DOF about the body's y axis; "free": 3 DOF
+    [[body.segments.tags]]            # keys as [[body.tags]]; placed in the segment frame
+    id = 404
+    size_m = 0.038
+    position_m = [-0.06, 0.0, 0.006]  # origin at the hinge, the body's axes at angle 0
+
+The segment frame turns relative to the body by ``R_rel = Rz(lateral) @ Ry(angle) @
+Rx(twist)`` (:func:`segment_rotation`); a positive ``angle`` lifts a segment pointing
+backwards. A segment's tags never enter the body's pose (they move with the segment), but
+every tag ID of a body, on it or on a segment, is distinct (:attr:`RigidBody.all_tag_ids`).
+
+Other keys are rejected (:data:`BODY_KEYS`, :data:`TAG_KEYS`, :data:`SEGMENT_KEYS`). A
+session config may add one body per individual (``[individuals.<name>]``,
+:mod:`gaptrack.config`): its table overrides these keys of ``[body]``, which then holds
+the shared defaults; an individual's ``segments`` list replaces the default one, as its
+``tags`` do.
 """
 
 from __future__ import annotations
@@ -40,18 +59,67 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from gaptrack.errors import ConfigError, InputError
-from gaptrack.geometry.rotations import euler_to_matrix
+from gaptrack.geometry.rotations import euler_to_matrix, rotation_about
 from gaptrack.tags.placement import TagPlacement
 from gaptrack.template.model import TemplateBody
 
 BODY_KEYS = ("name", "length_m", "mass_kg", "hip_height_m", "inertia_kg_m2", "head_m",
-             "width_m", "height_m", "box_m", "shape_points", "tags")
+             "width_m", "height_m", "box_m", "shape_points", "tags", "segments")
 """Keys of a ``[body]`` table."""
 TAG_KEYS = ("id", "size_m", "position_m", "rotation_deg")
-"""Keys of a ``[[body.tags]]`` entry."""
+"""Keys of a ``[[body.tags]]`` entry (and of a ``[[body.segments.tags]]`` entry)."""
+SEGMENT_KEYS = ("name", "hinge_m", "rotation", "tags")
+"""Keys of a ``[[body.segments]]`` entry."""
+ROTATIONS = ("sagittal", "free")
+"""Hinge kinds: ``sagittal`` turns about the body's y axis only (``angle``); ``free`` turns
+by ``lateral``, ``angle`` and ``twist``."""
+
+
+def segment_rotation(lateral: ArrayLike, angle: ArrayLike, twist: ArrayLike
+                     ) -> NDArray[np.float64]:
+    """Segment-to-body rotation ``Rz(lateral) @ Ry(angle) @ Rx(twist)`` (radians).
+
+    ``Ry`` is the right-handed rotation about +y, so a positive ``angle`` lifts a segment
+    pointing backwards (``-x -> (-cos a, 0, sin a)``), the opposite sign of body pitch.
+
+    Returns
+    -------
+    ndarray, shape (..., 3, 3), broadcast over the inputs.
+    """
+    return (rotation_about("z", lateral) @ rotation_about("y", angle)) @ rotation_about(
+        "x", twist)
+
+
+@dataclass(frozen=True)
+class Segment:
+    """A hinged body segment (a tail) and the tags it carries.
+
+    Attributes
+    ----------
+    name : str
+    hinge : ndarray, shape (3,)
+        Hinge point in the body frame (m), the segment frame's origin.
+    rotation : {"sagittal", "free"}
+        ``sagittal``: 1 DOF about the body's y axis; ``free``: lateral, angle, twist.
+    tags : tuple of TagPlacement
+        Tags placed in the segment frame (axes the body's when the angles are 0).
+    """
+
+    name: str
+    hinge: NDArray[np.float64]
+    rotation: str
+    tags: tuple[TagPlacement, ...]
+
+    @property
+    def tag_ids(self) -> list[int]:
+        return [t.tag_id for t in self.tags]
+
+    def corners(self) -> NDArray[np.float64]:
+        """Outer corners of all its tags in the segment frame, shape (4 T, 3)."""
+        return np.vstack([t.corners() for t in self.tags])
 
 
 @dataclass(frozen=True)
@@ -68,6 +136,7 @@ class RigidBody:
     template: TemplateBody
     shape: NDArray[np.float64] | None = None
     ellipsoid_m: NDArray[np.float64] | None = None
+    segments: tuple[Segment, ...] = ()
 
     def __post_init__(self) -> None:
         if (self.shape is None) == (self.ellipsoid_m is None):
@@ -75,7 +144,13 @@ class RigidBody:
 
     @property
     def tag_ids(self) -> list[int]:
+        """IDs of the tags on the body itself (those its pose is fitted to)."""
         return [t.tag_id for t in self.tags]
+
+    @property
+    def all_tag_ids(self) -> list[int]:
+        """IDs of every tag the body carries: its own, then each segment's."""
+        return self.tag_ids + [i for s in self.segments for i in s.tag_ids]
 
     def tag(self, tag_id: int) -> TagPlacement:
         for t in self.tags:
@@ -156,28 +231,9 @@ def load_body(table: Mapping, *, path: str | Path | None = None,
                else _number(table, "inertia_kg_m2", where, path))
     template = TemplateBody(length, _number(table, "mass_kg", where, path),
                             _number(table, "hip_height_m", where, path), inertia)
-    tags_spec = table.get("tags")
-    if not isinstance(tags_spec, list) or not tags_spec:
-        raise ConfigError(f"the body needs at least one [[{where}tags]] entry", path=path,
-                          key=where + "tags")
-    tags = []
-    for k, spec in enumerate(tags_spec):
-        w = f"{where}tags[{k}]."
-        if not isinstance(spec, Mapping):
-            raise ConfigError(f"{where}tags[{k}] must be a table ([[{where}tags]])", path=path,
-                              key=f"{where}tags[{k}]")
-        _check_keys(spec, TAG_KEYS, w, path)
-        if "id" not in spec:
-            raise ConfigError(f"missing key {w}id", path=path, key=w + "id")
-        if not isinstance(spec["id"], int) or isinstance(spec["id"], bool):
-            raise ConfigError(f"{w}id must be an integer tag ID (got {spec['id']!r})", path=path,
-                              key=w + "id")
-        if spec["id"] in {t.tag_id for t in tags}:
-            raise ConfigError(f"{w}id: tag {spec['id']} appears twice on the body", path=path,
-                              key=w + "id")
-        angles = np.radians(_vector(spec, "rotation_deg", w, path, (0.0, 0.0, 0.0)))
-        tags.append(TagPlacement(int(spec["id"]), _number(spec, "size_m", w, path),
-                            euler_to_matrix(*angles), _vector(spec, "position_m", w, path)))
+    taken: dict[int, str] = {}  # tag ID -> where on the body it is
+    tags = _tags(table.get("tags"), where, path, taken)
+    segments = _segments(table.get("segments", []), where, path, taken)
     shape = None
     if "shape_points" in table:
         shape_path = base / str(table["shape_points"])
@@ -209,5 +265,66 @@ def load_body(table: Mapping, *, path: str | Path | None = None,
     else:
         raise ConfigError(f"give {where}head_m or {where}shape_points (for the head)",
                           path=path, key=where + "head_m")
-    return RigidBody(str(table.get("name", "body")), tuple(tags), head, template, shape,
-                     ellipsoid)
+    return RigidBody(str(table.get("name", "body")), tags, head, template, shape,
+                     ellipsoid, segments)
+
+
+def _tags(spec: object, where: str, path, taken: dict[int, str]) -> tuple[TagPlacement, ...]:
+    """The tags of a ``[[<where>tags]]`` list (at least one); ``taken`` maps the tag IDs
+    already on the body to where they are, and gains these."""
+    if not isinstance(spec, list) or not spec:
+        raise ConfigError(f"the {'segment' if 'segments[' in where else 'body'} needs at "
+                          f"least one [[{where}tags]] entry",
+                          path=path, key=where + "tags")
+    tags = []
+    for k, entry in enumerate(spec):
+        w = f"{where}tags[{k}]."
+        if not isinstance(entry, Mapping):
+            raise ConfigError(f"{where}tags[{k}] must be a table ([[{where}tags]])", path=path,
+                              key=f"{where}tags[{k}]")
+        _check_keys(entry, TAG_KEYS, w, path)
+        if "id" not in entry:
+            raise ConfigError(f"missing key {w}id", path=path, key=w + "id")
+        tag_id = entry["id"]
+        if not isinstance(tag_id, int) or isinstance(tag_id, bool):
+            raise ConfigError(f"{w}id must be an integer tag ID (got {tag_id!r})", path=path,
+                              key=w + "id")
+        if tag_id in taken:
+            raise ConfigError(f"{w}id: tag {tag_id} appears twice on the body (also in "
+                              f"{taken[tag_id]})", path=path, key=w + "id",
+                              hint="every tag of a body and its segments needs its own ID")
+        taken[tag_id] = f"{where}tags"
+        angles = np.radians(_vector(entry, "rotation_deg", w, path, (0.0, 0.0, 0.0)))
+        tags.append(TagPlacement(int(tag_id), _number(entry, "size_m", w, path),
+                                 euler_to_matrix(*angles), _vector(entry, "position_m", w, path)))
+    return tuple(tags)
+
+
+def _segments(spec: object, where: str, path, taken: dict[int, str]) -> tuple[Segment, ...]:
+    """The hinged segments of a ``[[<where>segments]]`` list (see the module docstring)."""
+    if not isinstance(spec, list):
+        raise ConfigError(f"{where}segments must be a list of tables ([[{where}segments]])",
+                          path=path, key=where + "segments")
+    segments: list[Segment] = []
+    for k, entry in enumerate(spec):
+        w = f"{where}segments[{k}]."
+        if not isinstance(entry, Mapping):
+            raise ConfigError(f"{where}segments[{k}] must be a table ([[{where}segments]])",
+                              path=path, key=f"{where}segments[{k}]")
+        _check_keys(entry, SEGMENT_KEYS, w, path)
+        name = entry.get("name")
+        if not isinstance(name, str) or not name:
+            raise ConfigError(f"missing key {w}name (the segment's name, e.g. \"tail\")"
+                              if name is None else f"{w}name must be a non-empty string "
+                              f"(got {name!r})", path=path, key=w + "name")
+        if name in {s.name for s in segments}:
+            raise ConfigError(f"{w}name: segment {name!r} appears twice on the body",
+                              path=path, key=w + "name")
+        rotation = entry.get("rotation", "sagittal")
+        if rotation not in ROTATIONS:
+            raise ConfigError(f"{w}rotation must be one of {', '.join(ROTATIONS)} (got "
+                              f"{rotation!r})", path=path, key=w + "rotation")
+        hinge = _vector(entry, "hinge_m", w, path)
+        segments.append(Segment(name, hinge, rotation,
+                                _tags(entry.get("tags"), w, path, taken)))
+    return tuple(segments)

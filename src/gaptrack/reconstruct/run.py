@@ -12,7 +12,10 @@ Poses are computed in the calibration frame and expressed in the track frame of 
 config (``[track]``). The body pose is fitted to the corners of all its tags at once
 (tags placed in the body frame, origin at the CoM), leaving out a tag that disagrees with
 the others (:func:`gaptrack.reconstruct.pose.fit_poses_robust`); the head is the body
-model's head point.
+model's head point. The tags of the body's hinged segments (a tail) never enter the body
+fit: once the body poses are final, each segment's angles are fitted to its tags' corners
+with the body pose held (:mod:`gaptrack.reconstruct.segments`, the ``segments`` table);
+every tag, segment tags included, also gets its own pose in the ``poses`` table.
 
 A single-camera pose whose mirror image fits its corners about as well is decided by the
 neighbouring frames once all frames are fitted (:func:`resolve_mirrors`): the image whose
@@ -39,6 +42,7 @@ from gaptrack.geometry.rotations import matrix_to_euler
 from gaptrack.io.media import MediaInfo, probe, probe_all
 from gaptrack.io.tables import BODY, POSES
 from gaptrack.reconstruct.pose import TagPose, fit_poses, fit_poses_robust
+from gaptrack.reconstruct.segments import fit_segment, segment_warnings, segments_table
 from gaptrack.tags.codebook import TAG_CORNERS
 from gaptrack.tags.run import DetectOptions, camera_name, detect_files
 
@@ -71,6 +75,8 @@ class TrialResult:
     trial: pd.DataFrame | None = None
     frame_offsets: dict[str, int] = field(default_factory=dict)
     individual: str = ""
+    segments: pd.DataFrame | None = None
+    """The ``segments`` table (hinged segments' angles; empty for a body without any)."""
 
 
 def align_to_triggers(config: PipelineConfig, infos: Mapping[str, MediaInfo]
@@ -202,7 +208,7 @@ def identify_individual(detections: pd.DataFrame, individuals: Mapping[str, Rigi
         individual named (the message counts the detections of each).
     """
     counts = detections.tag_id.value_counts()
-    seen = {name: int(counts.reindex(body.tag_ids, fill_value=0).sum())
+    seen = {name: int(counts.reindex(body.all_tag_ids, fill_value=0).sum())
             for name, body in individuals.items()}
     seen = {name: n for name, n in seen.items() if n}
     if len(seen) == 1:
@@ -210,11 +216,11 @@ def identify_individual(detections: pd.DataFrame, individuals: Mapping[str, Rigi
     hint = "name the trial's individual ([[trial]] individual or the trials table)"
     if not seen:
         raise InputError("the trial's individual is unknown: no tag of any individual was "
-                         "detected (" + "; ".join(f"{name}: tags {body.tag_ids}" for name, body
+                         "detected (" + "; ".join(f"{name}: tags {body.all_tag_ids}" for name, body
                                                   in individuals.items()) + ")", hint=hint)
     raise InputError("the trial's individual is ambiguous: tags of several individuals were "
                      "detected (" + "; ".join(
-                         f"{name}: {n} detections of tags {individuals[name].tag_ids}"
+                         f"{name}: {n} detections of tags {individuals[name].all_tag_ids}"
                          for name, n in seen.items()) + ")", hint=hint)
 
 
@@ -233,18 +239,21 @@ def detect_trial(by_camera: Mapping[str, Path], config: PipelineConfig, *,
 
 
 def estimate_poses(detections: pd.DataFrame, by_camera: Mapping[str, Path],
-                   cameras: Sequence[Camera], config: PipelineConfig
-                   ) -> tuple[pd.DataFrame, pd.DataFrame, list[str]]:
+                   cameras: Sequence[Camera], config: PipelineConfig, *,
+                   with_segments: bool = False) -> tuple:
     """Tag and body poses in every trial frame from a trial's detections.
 
     Returns
     -------
     poses, body : the ``poses`` and ``body`` tables (track frame).
     warnings : what could not be computed (duplicate IDs, degenerate frames, unseen body).
+    segments : with ``with_segments`` only, a fourth item: the ``segments`` table.
     """
     solver = PoseSolver(by_camera, cameras, config)
     solver.add(detections)
-    return solver.finish()
+    poses, body, warnings = solver.finish()
+    return (poses, body, warnings, solver.segments) if with_segments else (poses, body,
+                                                                            warnings)
 
 
 class PoseSolver:
@@ -253,7 +262,8 @@ class PoseSolver:
     :meth:`add_segment` takes one camera's detections of a range of its frames; the trial
     frames that every camera has then done are fitted at once (each frame's poses depend
     on that frame's detections only). :meth:`finish` fits the rest and returns the same
-    tables and warnings as :func:`estimate_poses` of all the detections.
+    tables and warnings as :func:`estimate_poses` of all the detections; it also sets
+    :attr:`segments`, the ``segments`` table.
     """
 
     def __init__(self, by_camera: Mapping[str, Path], cameras: Sequence[Camera],
@@ -272,13 +282,14 @@ class PoseSolver:
         self.solved: dict[int, tuple[list[dict], dict, list[str]]] = {}
         self.error: Exception | None = None  # of a fit during add_segment, raised by finish
         self.unknown_cameras: set[str] = set()
+        self.segments: pd.DataFrame = segments_table(config.body, [], np.arange(0), config.fps)
 
     def add(self, detections: pd.DataFrame) -> None:
         """Take detections in (any frames; none may come twice). Those of a camera without
         a video and calibration here are left out, with one warning from :meth:`finish`."""
         known = detections.camera.isin(list(self.calibrated))
         self.unknown_cameras.update(detections.camera[~known].unique().tolist())
-        det = detections[known & detections.tag_id.isin(self.config.body.tag_ids)]
+        det = detections[known & detections.tag_id.isin(self.config.body.all_tag_ids)]
         corners = det[[f"{a}{i}" for i in range(4) for a in "uv"]].to_numpy().reshape(-1, 4, 2)
         trial_frame = det.frame.to_numpy() - np.array([self.config.offset(c)
                                                        for c in det.camera])
@@ -328,7 +339,7 @@ class PoseSolver:
             warnings += frame_warnings
         window = max(1, round(MIRROR_WINDOW_S * self.config.fps))
         series = {f"tag {tag.tag_id}": [rows[t] for rows, _, _ in frames]
-                  for t, tag in enumerate(body.tags)}
+                  for t, tag in enumerate(_all_tags(body))}
         series["body"] = [body_row for _, body_row, _ in frames]
         for name, rows in series.items():
             series[name], resolved, dropped = resolve_mirrors(rows, window)
@@ -342,8 +353,32 @@ class PoseSolver:
         warnings += _outlier_warnings(body_rows)
         if not any(r.get("_p") is not None for r in body_rows):
             warnings.append(f"the body's tag(s) {body.tag_ids} were never seen")
+        warnings += self._fit_segments(body_rows, series)
         tag_rows = [rows[f] for f in range(self.n_frames) for rows in series.values()]
         return _poses_frame(tag_rows), _body_frame(body_rows, body), warnings
+
+    def _fit_segments(self, body_rows: list[dict], tag_series: Mapping[str, list[dict]]
+                      ) -> list[str]:
+        """Fit the body's segments in every frame, from the final body poses (mirror images
+        decided), into :attr:`segments`; the warnings of the fits."""
+        config, body = self.config, self.config.body
+        names = list(self.calibrated)
+        cameras = [self.calibrated[c] for c in names]
+        track = config.track
+        R_body, p_body = _calibration_poses(body_rows, track)
+        fits = []
+        for segment in body.segments:
+            uv = np.full((len(names), self.n_frames, 4 * len(segment.tags), 2), np.nan)
+            for f in range(self.n_frames):
+                for t, tag in enumerate(segment.tags):
+                    for cam, corners in self.seen.get(f, {}).get(tag.tag_id, {}).items():
+                        if corners is not None:  # None: the ID twice in the frame
+                            uv[names.index(cam), f, 4 * t:4 * t + 4] = corners
+            tag_R = np.stack([_calibration_poses(tag_series[f"tag {tag.tag_id}"], track)[0]
+                              for tag in segment.tags], axis=1)
+            fits.append(fit_segment(cameras, segment, R_body, p_body, uv, tag_R=tag_R))
+        self.segments = segments_table(body, fits, np.arange(self.n_frames), config.fps)
+        return segment_warnings(body, fits)
 
     def _solve(self, frames: list[int]) -> dict[int, tuple[list[dict], dict, list[str]]]:
         """Tag rows, the body row and the warnings of each trial frame of ``frames``; the
@@ -356,9 +391,10 @@ class PoseSolver:
         n = len(frames)
         warnings: list[list[str]] = [[] for _ in frames]
         tag_rows: list[list[dict]] = [[] for _ in frames]
-        uv = np.full((len(names), n, 4 * len(body.tags), 2), np.nan)
+        tags = _all_tags(body)  # the body's own first: uv[..., :4 * len(body.tags)]
+        uv = np.full((len(names), n, 4 * len(tags), 2), np.nan)
         for i, f in enumerate(frames):
-            for t, tag in enumerate(body.tags):
+            for t, tag in enumerate(tags):
                 for cam, corners in self.seen.get(f, {}).get(tag.tag_id, {}).items():
                     if corners is not None:  # None: the ID twice in the frame
                         uv[names.index(cam), i, 4 * t:4 * t + 4] = corners
@@ -366,7 +402,7 @@ class PoseSolver:
         start_R, start_p = np.full((n, 3, 3), np.nan), np.full((n, 3), np.nan)
         n_posed = np.zeros(n, dtype=int)
         n_clear = np.zeros(n, dtype=int)  # tags posed without a mirror image
-        for t, tag in enumerate(body.tags):
+        for t, tag in enumerate(tags):
             fits = fit_poses(cameras, tag.size_m * TAG_CORNERS, uv[:, :, 4 * t:4 * t + 4])
             for i, f in enumerate(frames):
                 pose = fits.pose(i)
@@ -374,6 +410,8 @@ class PoseSolver:
                     warnings[i].append(f"frame {f}, tag {tag.tag_id}: {fits.problems[i]}")
                 tag_rows[i].append(_pose_row(f, config.fps, pose, config, {
                     "tag_id": tag.tag_id, "n_cameras": 0 if pose is None else pose.n_cameras}))
+            if t >= len(body.tags):
+                continue  # a segment's tag: its own pose only, never the body's
             # one tag seen: the body pose is that tag's pose moved by its placement, which
             # is already the body's optimum when only that tag's corners were seen
             posed = np.isfinite(fits.p).all(axis=1)
@@ -386,6 +424,7 @@ class PoseSolver:
         fresh = (n_posed != 1) | (n_clear == 0)
         start_R[fresh], start_p[fresh] = np.nan, np.nan
         model = np.vstack([tag.corners() for tag in body.tags])
+        seen_tags, uv = seen_tags[:, :len(body.tags)], uv[:, :, :4 * len(body.tags)]
         fit = fit_poses_robust(cameras, model, uv, initial=(start_R, start_p),
                                groups=[range(4 * t, 4 * t + 4) for t in range(len(body.tags))])
         bodies = fit.poses
@@ -476,6 +515,23 @@ _BOOKKEEPING = frozenset({"_dropped", "_unresolved"})
 """Row entries of the frame's fit, not of one pose (kept when the mirror image is taken)."""
 
 
+def _all_tags(body: RigidBody) -> tuple:
+    """The body's tags, then each segment's (the order of :attr:`RigidBody.all_tag_ids`)."""
+    return body.tags + tuple(t for s in body.segments for t in s.tags)
+
+
+def _calibration_poses(rows: list[dict], track) -> tuple[NDArray, NDArray]:
+    """Rotations (F, 3, 3) and origins (F, 3) of pose rows (track frame) in the
+    calibration frame; NaN where a row has no pose."""
+    R = np.full((len(rows), 3, 3), np.nan)
+    p = np.full((len(rows), 3), np.nan)
+    posed = [i for i, r in enumerate(rows) if r.get("_R") is not None]
+    if posed:
+        R[posed] = track.R @ np.array([rows[i]["_R"] for i in posed])
+        p[posed] = np.array([rows[i]["_p"] for i in posed]) @ track.R.T + track.origin
+    return R, p
+
+
 def _rotations(rows: list[dict], frames: NDArray[np.intp]) -> NDArray:
     """The rotations (K, 3, 3) of the rows ``frames``."""
     return np.array([rows[i]["_R"] for i in frames]).reshape(-1, 3, 3)
@@ -551,13 +607,15 @@ def reconstruct_trial(videos: Sequence[str | Path], cameras: Sequence[Camera],
     if config.individuals:
         individual = individual or identify_individual(detections, config.individuals)
         config = config.for_individual(individual)
-    poses, body, pose_warnings = estimate_poses(detections, by_camera, cameras, config)
+    poses, body, pose_warnings, segments = estimate_poses(detections, by_camera, cameras,
+                                                          config, with_segments=True)
     kin = trial = None
     if gap_length_m is not None:
         kin, trial = trial_kinematics(body, config, gap_length_m=gap_length_m,
                                       trial_name=trial_name, individual=individual)
     return TrialResult(detections, poses, body, warnings + pose_warnings, kin, trial,
-                       dict(config.frame_offsets), individual if config.individuals else "")
+                       dict(config.frame_offsets), individual if config.individuals else "",
+                       segments)
 
 
 def _poses_frame(rows: list[dict]) -> pd.DataFrame:
