@@ -42,7 +42,12 @@ from gaptrack.geometry.rotations import matrix_to_euler
 from gaptrack.io.media import MediaInfo, probe, probe_all
 from gaptrack.io.tables import BODY, POSES
 from gaptrack.reconstruct.pose import TagPose, fit_poses, fit_poses_robust
-from gaptrack.reconstruct.segments import fit_segment, segment_warnings, segments_table
+from gaptrack.reconstruct.segments import (
+    empty_segments_table,
+    fit_segment,
+    segment_warnings,
+    segments_table,
+)
 from gaptrack.tags.codebook import TAG_CORNERS
 from gaptrack.tags.run import DetectOptions, camera_name, detect_files
 
@@ -282,7 +287,7 @@ class PoseSolver:
         self.solved: dict[int, tuple[list[dict], dict, list[str]]] = {}
         self.error: Exception | None = None  # of a fit during add_segment, raised by finish
         self.unknown_cameras: set[str] = set()
-        self.segments: pd.DataFrame = segments_table(config.body, [], np.arange(0), config.fps)
+        self.segments: pd.DataFrame = empty_segments_table()  # set by finish
 
     def add(self, detections: pd.DataFrame) -> None:
         """Take detections in (any frames; none may come twice). Those of a camera without

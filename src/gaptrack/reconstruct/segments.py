@@ -10,7 +10,7 @@ Levenberg-Marquardt run for all frames at once (each frame its own 1- or 3-param
 problem, as :mod:`gaptrack.reconstruct.pose` does for poses), with the projection's exact
 Jacobian.
 
-First values: a sagittal hinge tries every 5 deg and starts from the best (so no single
+First values: a sagittal hinge tries every 10 deg and starts from the best (so no single
 tag's mirror image or a bad guess can hold it in a wrong valley); a free hinge starts from
 the best of the rotations that the seen tags' own poses imply, else from the nearest frame
 already fitted. The angle's standard deviation comes from the Gauss-Newton covariance
@@ -47,7 +47,7 @@ from gaptrack.reconstruct.pose import (
     _inverse,
 )
 
-_GRID = np.radians(np.arange(-180.0, 180.0, 5.0))
+_GRID = np.radians(np.arange(-180.0, 180.0, 10.0))
 """First angles a sagittal hinge tries; the cost is smooth on a much wider scale."""
 _MAX_STEPS = 100
 _GENERATORS = {axis: np.array(m, dtype=float) for axis, m in {
@@ -116,7 +116,7 @@ def fit_segment(cameras: Sequence[Camera], segment: Segment, R_body: NDArray,
         row, tag = np.nonzero(seen_tag[todo])  # every (frame, tag) to leave out
         without = uv[:, todo[row]].copy()
         for t in range(n_tags):
-            without[:, row[tag == t], 4 * t:4 * t + 4] = np.nan
+            without[:, tag == t, 4 * t:4 * t + 4] = np.nan
         sub_R = None if tag_R is None else tag_R[todo[row]]
         fits = _fit(cameras, segment, R_body[todo[row]], p_body[todo[row]], without, sub_R,
                     corner_sigma_px)
@@ -163,11 +163,15 @@ def segments_table(body: RigidBody, fits: Sequence[SegmentFit], frames: NDArray,
             "angular_velocity_deg_s": _moving_mean(_time_derivative(angle_deg, 1.0 / fps)),
             "n_tags": fit.n_tags, "n_cameras": fit.n_cameras,
             "reproj_rms_px": fit.reproj_rms_px, "sd_angle_deg": np.degrees(fit.sd_angle_rad)}))
-    table = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(
-        {c.name: pd.Series(dtype="object" if c.dtype == "string" else c.dtype)
-         for c in SEGMENTS.columns})
+    table = pd.concat(parts, ignore_index=True) if parts else empty_segments_table()
     return table[SEGMENTS.names].astype({"frame": "int64", "n_tags": "int64",
                                          "n_cameras": "int64"})
+
+
+def empty_segments_table() -> pd.DataFrame:
+    """A ``segments`` table without rows (a body without segments)."""
+    return pd.DataFrame({c.name: pd.Series(dtype="object" if c.dtype == "string" else c.dtype)
+                         for c in SEGMENTS.columns})
 
 
 def segment_warnings(body: RigidBody, fits: Sequence[SegmentFit]) -> list[str]:
@@ -207,12 +211,14 @@ def _fit(cameras: Sequence[Camera], segment: Segment, R_body: NDArray, p_body: N
     seen = np.isfinite(uv).all(axis=-1)  # (C, N, K)
     posed = np.isfinite(R_body).all(axis=(1, 2)) & np.isfinite(p_body).all(axis=1)
     todo = np.flatnonzero(posed & seen.any(axis=(0, 2)))
+    out = _Fit(np.full((n, 3), np.nan), np.full(n, np.nan), np.zeros(n, dtype=np.int64),
+               np.full(n, np.nan))
+    if not todo.size:
+        return out
     problem = _Problem(cameras, segment.hinge, model, free, R_body[todo], p_body[todo],
                        uv[:, todo], seen[:, todo])
     start = _first_angles(problem, None if tag_R is None else tag_R[todo], segment)
     theta, res, jac = _refine(problem, start)
-    out = _Fit(np.full((n, 3), np.nan), np.full(n, np.nan), np.zeros(n, dtype=np.int64),
-               np.full(n, np.nan))
     n_res = 2 * seen[:, todo].sum(axis=(0, 2))
     cost = np.sum(res.reshape(len(todo), -1) ** 2, axis=1)
     fine = np.isfinite(cost) & np.isfinite(theta).all(axis=1)
@@ -301,7 +307,7 @@ def _wrap(a: NDArray) -> NDArray:
 
 
 def _first_angles(problem: _Problem, tag_R: NDArray | None, segment: Segment) -> NDArray:
-    """First angles (n, D) of the frames: the best of a 5 deg grid (sagittal) or of the
+    """First angles (n, D) of the frames: the best of a 10 deg grid (sagittal) or of the
     seen tags' rotations (free), else those of the nearest frame that has some."""
     n = len(problem.R_body)
     rows = np.arange(n)
