@@ -391,31 +391,40 @@ def _detections(tags, uv) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def test_the_trial_tables_and_the_body_pose_unchanged_by_the_tail(monkeypatch):
+@pytest.mark.parametrize("segment", [TAIL, FREE_TAIL], ids=["sagittal", "free"])
+def test_the_trial_tables_and_the_body_pose_unchanged_by_the_tail(monkeypatch, segment):
     """Detections of the body and tail tags: the body table is the same bit for bit as from
-    the body tags alone (the tail never enters the body fit), the tail tags get their own
-    rows in the poses table, and the segments table holds the tail's angles."""
+    the body tags alone (the tail never enters the body fit), so is the poses table (the
+    body's tags only), and the segments table holds the tail's angles."""
+    config = dataclasses.replace(TAILED, body=dataclasses.replace(TAILED.body,
+                                                                  segments=(segment,)))
     rng = np.random.default_rng(8)
     n = 30
     R_b, p_b = _body_poses(rng, n)
     truth = _sagittal(np.linspace(100, 55, n))
+    truth[:, 0] = np.radians(10.0) * (segment.rotation == "free")  # swung to the left
     body_uv = _project(*_tag_world(TAILED.body.tags, None, R_b, p_b, None), rng)
-    tail_uv = _tail_pixels(TAIL, R_b, p_b, truth, rng)
+    tail_uv = _tail_pixels(segment, R_b, p_b, truth, rng)
     body_det = _detections(TAILED.body.tags, body_uv)
-    both = pd.concat([body_det, _detections(TAIL.tags, tail_uv)], ignore_index=True)
+    both = pd.concat([body_det, _detections(segment.tags, tail_uv)], ignore_index=True)
     monkeypatch.setattr(run, "probe", lambda path: type("Info", (), {"n_frames": n}))
     by_camera = {c.name: Path(f"{c.name}.mp4") for c in CAMERAS}
-    poses, body, warnings, segments = run.estimate_poses(both, by_camera, CAMERAS, TAILED,
+    poses, body, warnings, segments = run.estimate_poses(both, by_camera, CAMERAS, config,
                                                          with_segments=True)
-    alone = run.estimate_poses(body_det, by_camera, CAMERAS, TAILED)
+    alone = run.estimate_poses(body_det, by_camera, CAMERAS, config)
     pd.testing.assert_frame_equal(body, alone[1], check_exact=True)
     assert warnings == alone[2] == []
-    assert sorted(poses.tag_id.unique()) == [404, 418, 424, 1039, 2615]
-    pd.testing.assert_frame_equal(poses[poses.tag_id.isin([1039, 2615])].reset_index(drop=True),
-                                  alone[0][alone[0].tag_id.isin([1039, 2615])].reset_index(
-                                      drop=True), check_exact=True)
+    pd.testing.assert_frame_equal(poses, alone[0], check_exact=True)
     assert list(segments.columns) == SEGMENTS.names and len(segments) == n
-    assert np.abs(segments.angle_deg - truth[:, 1] * 180 / np.pi).max() < 0.2
+    assert np.abs(segments.angle_deg - np.degrees(truth[:, 1])).max() < 0.2
+    fitted = np.radians(segments[["lateral_deg", "angle_deg", "twist_deg"]].to_numpy())
+    turn = Rotation.from_matrix(np.swapaxes(segment_rotation(*truth.T), 1, 2)
+                                @ segment_rotation(*fitted.T)).as_rotvec()
+    assert np.degrees(np.linalg.norm(turn, axis=1)).max() < 0.3
+    away = np.abs(segments.angle_deg - 90) > 20  # lateral and twist defined (no gimbal lock)
+    assert away.sum() >= 10
+    assert np.abs(segments.lateral_deg - np.degrees(truth[:, 0]))[away].max() < 0.5
+    assert np.abs(segments.twist_deg)[away].max() < 0.5
     assert (segments.n_cameras > 0).all()
-    unseen = run.estimate_poses(body_det, by_camera, CAMERAS, TAILED, with_segments=True)[3]
+    unseen = run.estimate_poses(body_det, by_camera, CAMERAS, config, with_segments=True)[3]
     assert len(unseen) == n and unseen.angle_deg.isna().all() and (unseen.n_cameras == 0).all()

@@ -15,7 +15,7 @@ the others (:func:`gaptrack.reconstruct.pose.fit_poses_robust`); the head is the
 model's head point. The tags of the body's hinged segments (a tail) never enter the body
 fit: once the body poses are final, each segment's angles are fitted to its tags' corners
 with the body pose held (:mod:`gaptrack.reconstruct.segments`, the ``segments`` table);
-every tag, segment tags included, also gets its own pose in the ``poses`` table.
+the ``poses`` table holds the body's own tags only.
 
 A single-camera pose whose mirror image fits its corners about as well is decided by the
 neighbouring frames once all frames are fitted (:func:`resolve_mirrors`): the image whose
@@ -52,9 +52,9 @@ from gaptrack.tags.codebook import TAG_CORNERS
 from gaptrack.tags.run import DetectOptions, camera_name, detect_files
 
 Progress = Callable[[str, int, int], None]
-RULES = "poses-2"
-"""Version of the pose fitting's rules (robust multi-tag fit, mirror images), part of the
-session cache key of the poses and body tables."""
+RULES = "poses-3"
+"""Version of the pose fitting's rules (robust multi-tag fit, mirror images, hinged
+segments), part of the session cache key of the poses, body and segments tables."""
 
 MIRROR_WINDOW_S = 0.05
 """Unambiguous frames at most this far (25 frames at 500 frames/s) from a single-camera
@@ -344,7 +344,7 @@ class PoseSolver:
             warnings += frame_warnings
         window = max(1, round(MIRROR_WINDOW_S * self.config.fps))
         series = {f"tag {tag.tag_id}": [rows[t] for rows, _, _ in frames]
-                  for t, tag in enumerate(_all_tags(body))}
+                  for t, tag in enumerate(body.tags)}
         series["body"] = [body_row for _, body_row, _ in frames]
         for name, rows in series.items():
             series[name], resolved, dropped = resolve_mirrors(rows, window)
@@ -358,14 +358,15 @@ class PoseSolver:
         warnings += _outlier_warnings(body_rows)
         if not any(r.get("_p") is not None for r in body_rows):
             warnings.append(f"the body's tag(s) {body.tag_ids} were never seen")
-        warnings += self._fit_segments(body_rows, series)
+        warnings += self._fit_segments(body_rows)
         tag_rows = [rows[f] for f in range(self.n_frames) for rows in series.values()]
         return _poses_frame(tag_rows), _body_frame(body_rows, body), warnings
 
-    def _fit_segments(self, body_rows: list[dict], tag_series: Mapping[str, list[dict]]
-                      ) -> list[str]:
+    def _fit_segments(self, body_rows: list[dict]) -> list[str]:
         """Fit the body's segments in every frame, from the final body poses (mirror images
-        decided), into :attr:`segments`; the warnings of the fits."""
+        decided), into :attr:`segments`; the warnings of the fits. A free hinge's first
+        values come from its tags' own poses (both mirror images where one camera cannot
+        tell them apart: the segment fit takes the one that fits best)."""
         config, body = self.config, self.config.body
         names = list(self.calibrated)
         cameras = [self.calibrated[c] for c in names]
@@ -379,8 +380,11 @@ class PoseSolver:
                     for cam, corners in self.seen.get(f, {}).get(tag.tag_id, {}).items():
                         if corners is not None:  # None: the ID twice in the frame
                             uv[names.index(cam), f, 4 * t:4 * t + 4] = corners
-            tag_R = np.stack([_calibration_poses(tag_series[f"tag {tag.tag_id}"], track)[0]
-                              for tag in segment.tags], axis=1)
+            tag_R = None
+            if segment.rotation == "free":
+                tag_R = np.stack([_rotations_and_mirrors(fit_poses(
+                    cameras, tag.size_m * TAG_CORNERS, uv[:, :, 4 * t:4 * t + 4]))
+                    for t, tag in enumerate(segment.tags)], axis=1)
             fits.append(fit_segment(cameras, segment, R_body, p_body, uv, tag_R=tag_R))
         self.segments = segments_table(body, fits, np.arange(self.n_frames), config.fps)
         return segment_warnings(body, fits)
@@ -396,10 +400,9 @@ class PoseSolver:
         n = len(frames)
         warnings: list[list[str]] = [[] for _ in frames]
         tag_rows: list[list[dict]] = [[] for _ in frames]
-        tags = _all_tags(body)  # the body's own first: uv[..., :4 * len(body.tags)]
-        uv = np.full((len(names), n, 4 * len(tags), 2), np.nan)
+        uv = np.full((len(names), n, 4 * len(body.tags), 2), np.nan)
         for i, f in enumerate(frames):
-            for t, tag in enumerate(tags):
+            for t, tag in enumerate(body.tags):
                 for cam, corners in self.seen.get(f, {}).get(tag.tag_id, {}).items():
                     if corners is not None:  # None: the ID twice in the frame
                         uv[names.index(cam), i, 4 * t:4 * t + 4] = corners
@@ -407,7 +410,7 @@ class PoseSolver:
         start_R, start_p = np.full((n, 3, 3), np.nan), np.full((n, 3), np.nan)
         n_posed = np.zeros(n, dtype=int)
         n_clear = np.zeros(n, dtype=int)  # tags posed without a mirror image
-        for t, tag in enumerate(tags):
+        for t, tag in enumerate(body.tags):
             fits = fit_poses(cameras, tag.size_m * TAG_CORNERS, uv[:, :, 4 * t:4 * t + 4])
             for i, f in enumerate(frames):
                 pose = fits.pose(i)
@@ -415,8 +418,6 @@ class PoseSolver:
                     warnings[i].append(f"frame {f}, tag {tag.tag_id}: {fits.problems[i]}")
                 tag_rows[i].append(_pose_row(f, config.fps, pose, config, {
                     "tag_id": tag.tag_id, "n_cameras": 0 if pose is None else pose.n_cameras}))
-            if t >= len(body.tags):
-                continue  # a segment's tag: its own pose only, never the body's
             # one tag seen: the body pose is that tag's pose moved by its placement, which
             # is already the body's optimum when only that tag's corners were seen
             posed = np.isfinite(fits.p).all(axis=1)
@@ -429,7 +430,6 @@ class PoseSolver:
         fresh = (n_posed != 1) | (n_clear == 0)
         start_R[fresh], start_p[fresh] = np.nan, np.nan
         model = np.vstack([tag.corners() for tag in body.tags])
-        seen_tags, uv = seen_tags[:, :len(body.tags)], uv[:, :, :4 * len(body.tags)]
         fit = fit_poses_robust(cameras, model, uv, initial=(start_R, start_p),
                                groups=[range(4 * t, 4 * t + 4) for t in range(len(body.tags))])
         bodies = fit.poses
@@ -520,9 +520,11 @@ _BOOKKEEPING = frozenset({"_dropped", "_unresolved"})
 """Row entries of the frame's fit, not of one pose (kept when the mirror image is taken)."""
 
 
-def _all_tags(body: RigidBody) -> tuple:
-    """The body's tags, then each segment's (the order of :attr:`RigidBody.all_tag_ids`)."""
-    return body.tags + tuple(t for s in body.segments for t in s.tags)
+def _rotations_and_mirrors(batch) -> NDArray:
+    """Rotations (N, 2, 3, 3) of a :class:`PoseBatch`: each frame's pose, then its mirror
+    image (NaN where none)."""
+    mirror = np.full_like(batch.R, np.nan) if batch.mirror is None else batch.mirror.R
+    return np.stack([batch.R, mirror], axis=1)
 
 
 def _calibration_poses(rows: list[dict], track) -> tuple[NDArray, NDArray]:

@@ -100,8 +100,9 @@ def fit_segment(cameras: Sequence[Camera], segment: Segment, R_body: NDArray,
         The body's pose in each frame (world = the cameras' frame); NaN: no body pose.
     uv : ndarray, shape (C, N, 4 T, 2)
         Detected corners of the segment's tags (``segment.corners()`` order); NaN unseen.
-    tag_R : ndarray, shape (N, T, 3, 3), optional
-        The tags' own fitted world rotations (NaN: none), first values of a free hinge.
+    tag_R : ndarray, shape (N, T, 3, 3) or (N, T, M, 3, 3), optional
+        The tags' own fitted world rotations (NaN: none), or M candidates of each (a pose
+        and its mirror image): first values of a free hinge, the best-fitting is taken.
     corner_sigma_px : float
         Expected corner noise, the floor of the uncertainty scale.
     """
@@ -170,8 +171,7 @@ def segments_table(body: RigidBody, fits: Sequence[SegmentFit], frames: NDArray,
 
 def empty_segments_table() -> pd.DataFrame:
     """A ``segments`` table without rows (a body without segments)."""
-    return pd.DataFrame({c.name: pd.Series(dtype="object" if c.dtype == "string" else c.dtype)
-                         for c in SEGMENTS.columns})
+    return pd.DataFrame({c.name: pd.Series(dtype=c.dtype) for c in SEGMENTS.columns})
 
 
 def segment_warnings(body: RigidBody, fits: Sequence[SegmentFit]) -> list[str]:
@@ -317,10 +317,12 @@ def _first_angles(problem: _Problem, tag_R: NDArray | None, segment: Segment) ->
         return _GRID[np.argmin(costs, axis=1)][:, None]
     candidates = [np.zeros((n, 3))]
     if tag_R is not None:
+        tag_R = tag_R.reshape(n, len(segment.tags), -1, 3, 3)
         for t, tag in enumerate(segment.tags):
-            R_rel = np.swapaxes(problem.R_body, 1, 2) @ tag_R[:, t] @ tag.R.T
-            candidates.append(np.where(np.isfinite(R_rel).all(axis=(1, 2))[:, None],
-                                       _decompose(R_rel), np.nan))
+            for m in range(tag_R.shape[2]):
+                R_rel = np.swapaxes(problem.R_body, 1, 2) @ tag_R[:, t, m] @ tag.R.T
+                candidates.append(np.where(np.isfinite(R_rel).all(axis=(1, 2))[:, None],
+                                           _decompose(R_rel), np.nan))
     costs = np.stack([problem.cost(np.nan_to_num(c), rows)
                       + np.where(np.isfinite(c).all(axis=1), 0.0, np.inf)
                       for c in candidates], axis=1)

@@ -4,8 +4,8 @@
 stage       key (besides the gaptrack version)          outputs
 =========== =========================================== ====================================
 detect      camera media digests, detector options      ``detections.parquet``
-poses       detect key, calibration digest, body,       ``poses.parquet``, ``body.parquet``
-            individuals, the trial's individual,
+poses       detect key, calibration digest, body,       ``poses.parquet``, ``body.parquet``,
+            individuals, the trial's individual,        ``segments.parquet``
             track placement, frame offsets, fps
 kinematics  poses key, gap length, ``[classify]``,      ``kinematics.parquet``,
             body, track width and gap depth, trial      ``trial.parquet``
@@ -46,6 +46,7 @@ from gaptrack.io.tables import (
     DETECTIONS,
     KINEMATICS,
     POSES,
+    SEGMENTS,
     TRIAL,
     TableSchema,
     read_table,
@@ -82,12 +83,13 @@ RECORDING_SUFFIXES = frozenset({".mraw", ".cine"})
 
 STAGE_OUTPUTS: dict[str, tuple[str, ...]] = {
     "detect": ("detections.parquet",),
-    "poses": ("poses.parquet", "body.parquet"),
+    "poses": ("poses.parquet", "body.parquet", "segments.parquet"),
     "kinematics": ("kinematics.parquet", "trial.parquet"),
     "recording": ("recording.rrd",),
 }
 _SCHEMAS: dict[str, TableSchema] = {"detections": DETECTIONS, "poses": POSES, "body": BODY,
-                                    "kinematics": KINEMATICS, "trial": TRIAL}
+                                    "segments": SEGMENTS, "kinematics": KINEMATICS,
+                                    "trial": TRIAL}
 
 Tick = Callable[[int], None]
 """``tick(frames)``: that many more frames were processed."""
@@ -212,10 +214,13 @@ def find_videos(folder: Path, cameras: Sequence[str]) -> tuple[dict[str, Path], 
 
 
 def write_trial(result: TrialResult, folder: Path, *, force: bool) -> None:
-    """Write a trial's detections, poses and body (and kinematics, trial) atomically."""
+    """Write a trial's detections, poses and body (and segments, kinematics, trial)
+    atomically."""
     write_table(result.detections, folder / "detections.parquet", DETECTIONS, force=force)
     write_table(result.poses, folder / "poses.parquet", POSES, force=force)
     write_table(result.body, folder / "body.parquet", BODY, force=force)
+    if result.segments is not None:
+        write_table(result.segments, folder / "segments.parquet", SEGMENTS, force=force)
     if result.kinematics is not None:
         write_table(result.kinematics, folder / "kinematics.parquet", KINEMATICS, force=force)
     if result.trial is not None:
@@ -345,11 +350,13 @@ class _TrialRun:
         solver, self.poses_so_far = self.poses_so_far, None
         if solver is not None:  # fed by this run's detection
             poses, body, warnings = solver.finish()
+            segments = solver.segments
         else:
-            poses, body, warnings = estimate_poses(self.table("detections"), by_camera,
-                                                   cameras, self.config)
+            poses, body, warnings, segments = estimate_poses(
+                self.table("detections"), by_camera, cameras, self.config, with_segments=True)
         self.write("poses", poses)
         self.write("body", body)
+        self.write("segments", segments)
         return warnings
 
     def _kinematics(self) -> list[str]:
@@ -369,7 +376,8 @@ class _TrialRun:
         gap = has_gap(trial)
         result = TrialResult(self.table("detections"), self.table("poses"), self.table("body"),
                              kinematics=self.table("kinematics") if gap else None,
-                             trial=self.table("trial") if gap else None)
+                             trial=self.table("trial") if gap else None,
+                             segments=self.table("segments"))
         write_recording(self.task.out / "recording.rrd", cameras=cameras,
                         config=self.config, videos=videos, result=result,
                         trial_name=trial.name, gap_length_m=trial.gap_length_m if gap else None)
