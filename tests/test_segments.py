@@ -214,7 +214,7 @@ position_m = [-0.06, 0.0, 0.006]
 
 def test_sagittal_angle_within_a_fifth_of_a_degree_over_the_whole_circle():
     """0.1 px corner noise, any body pose near the gap, any tail angle: every fitted angle
-    is within 0.2 deg (measured: max 0.06, RMS 0.02 deg), and the reported sd matches the
+    is within 0.2 deg (measured: max 0.07, RMS 0.02 deg), and the reported sd matches the
     scatter."""
     rng = np.random.default_rng(0)
     n = 300
@@ -237,7 +237,7 @@ def test_sagittal_angle_within_a_fifth_of_a_degree_over_the_whole_circle():
 def test_the_paper_tail_motion_is_recovered_with_its_speed():
     """The tail rests at +100 deg and swings back at 315 deg/s to +55 deg; the table's
     angle is within 0.2 deg and its angular velocity, the 4-frame mean of the central
-    difference, within 5 deg/s of the true speed away from the two corners."""
+    difference, within 5 deg/s of the true speed away from the two corners (measured 2.3)."""
     rng = np.random.default_rng(1)
     fps, n = 500.0, 120
     t = np.arange(n) / fps
@@ -278,7 +278,7 @@ def test_angles_are_unwrapped_through_180_degrees():
 
 def test_a_free_hinge_recovers_all_three_angles():
     """Lateral and twist within +-20 deg, any angle: the fitted rotation is within 0.3 deg
-    of the truth (measured: max 0.29, RMS 0.07 deg), the angle itself within 0.2 deg, and
+    of the truth (measured: max 0.22, RMS 0.07 deg), the angle itself within 0.2 deg, and
     lateral and twist within 0.5 deg away from the angle +-90 deg, where Rz Ry Rx cannot
     tell lateral from twist (gimbal lock: only their sum or difference is defined)."""
     rng = np.random.default_rng(3)
@@ -318,7 +318,7 @@ def test_frames_without_the_body_pose_or_any_tail_tag_are_nan():
 
 def test_one_tag_in_one_camera_is_enough():
     """Only the dorsal tag, in one camera at a time: still within 0.2 deg (the hinge
-    and the body pose are known; measured max about 0.05 deg)."""
+    and the body pose are known; measured max 0.07 deg)."""
     rng = np.random.default_rng(5)
     n = 90
     R_b, p_b = _body_poses(rng, n)
