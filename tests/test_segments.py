@@ -17,7 +17,7 @@ from scipy.spatial.transform import Rotation
 import gaptrack.reconstruct.run as run
 from gaptrack.body.model import segment_rotation
 from gaptrack.config import load_config
-from gaptrack.errors import ConfigError
+from gaptrack.errors import ConfigError, OutputExistsError
 from gaptrack.geometry import euler_to_matrix
 from gaptrack.io.tables import SEGMENTS
 from gaptrack.reconstruct.pose import fit_poses
@@ -428,3 +428,22 @@ def test_the_trial_tables_and_the_body_pose_unchanged_by_the_tail(monkeypatch, s
     assert (segments.n_cameras > 0).all()
     unseen = run.estimate_poses(body_det, by_camera, CAMERAS, config, with_segments=True)[3]
     assert len(unseen) == n and unseen.angle_deg.isna().all() and (unseen.n_cameras == 0).all()
+
+
+def test_write_trial_writes_the_segments_table(tmp_path):
+    from gaptrack.io.tables import BODY, DETECTIONS, POSES, read_table
+    from gaptrack.session import write_trial
+
+    rng = np.random.default_rng(9)
+    n = 8
+    R_b, p_b = _body_poses(rng, n)
+    uv = _tail_pixels(TAIL, R_b, p_b, _sagittal(np.full(n, 70.0)), rng)
+    segments = segments_table(TAILED.body, [fit_segment(CAMERAS, TAIL, R_b, p_b, uv)],
+                              np.arange(n), 500.0)
+    empty = [pd.DataFrame({c.name: pd.Series(dtype=c.dtype) for c in schema.columns})
+             for schema in (DETECTIONS, POSES, BODY)]
+    write_trial(run.TrialResult(*empty, segments=segments), tmp_path, force=False)
+    pd.testing.assert_frame_equal(read_table(tmp_path / "segments.parquet", SEGMENTS),
+                                  segments, check_dtype=False)
+    with pytest.raises(OutputExistsError):
+        write_trial(run.TrialResult(*empty, segments=segments), tmp_path, force=False)

@@ -35,13 +35,13 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from gaptrack.body.model import RigidBody
-from gaptrack.config import PipelineConfig
+from gaptrack.config import PipelineConfig, TrackPlacement
 from gaptrack.errors import ConfigError, InputError
 from gaptrack.geometry.camera import Camera
 from gaptrack.geometry.rotations import matrix_to_euler
 from gaptrack.io.media import MediaInfo, probe, probe_all
 from gaptrack.io.tables import BODY, POSES
-from gaptrack.reconstruct.pose import TagPose, fit_poses, fit_poses_robust
+from gaptrack.reconstruct.pose import PoseBatch, TagPose, fit_poses, fit_poses_robust
 from gaptrack.reconstruct.segments import (
     empty_segments_table,
     fit_segment,
@@ -520,14 +520,14 @@ _BOOKKEEPING = frozenset({"_dropped", "_unresolved"})
 """Row entries of the frame's fit, not of one pose (kept when the mirror image is taken)."""
 
 
-def _rotations_and_mirrors(batch) -> NDArray:
+def _rotations_and_mirrors(batch: PoseBatch) -> NDArray:
     """Rotations (N, 2, 3, 3) of a :class:`PoseBatch`: each frame's pose, then its mirror
     image (NaN where none)."""
     mirror = np.full_like(batch.R, np.nan) if batch.mirror is None else batch.mirror.R
     return np.stack([batch.R, mirror], axis=1)
 
 
-def _calibration_poses(rows: list[dict], track) -> tuple[NDArray, NDArray]:
+def _calibration_poses(rows: list[dict], track: TrackPlacement) -> tuple[NDArray, NDArray]:
     """Rotations (F, 3, 3) and origins (F, 3) of pose rows (track frame) in the
     calibration frame; NaN where a row has no pose."""
     R = np.full((len(rows), 3, 3), np.nan)
