@@ -370,6 +370,25 @@ def test_a_tag_whose_corners_disagree_is_left_out():
                         f"{bad.size})"]
 
 
+def test_tags_that_all_disagree_are_kept_and_said_so():
+    """Both seen tags off (the dorsal by 12 px, the tip by -12 px, in every camera): no one
+    tag to blame, so the frame keeps its fit, marked unresolved, with its high error."""
+    rng = np.random.default_rng(10)
+    n = 6
+    R_b, p_b = _body_poses(rng, n)
+    uv = _tail_pixels(TAIL, R_b, p_b, _sagittal(np.full(n, 60.0)), rng)
+    uv[:, :, 0:4] += 12.0
+    uv[:, :, 8:12] -= 12.0
+    fit = fit_segment(CAMERAS, TAIL, R_b, p_b, uv)
+    two = fit.n_tags >= 2
+    assert two.sum() >= 3
+    assert fit.unresolved[two].all() and not fit.dropped.any()
+    assert (fit.reproj_rms_px[two] > 5).all()
+    (warning,) = segment_warnings(TAILED.body, [fit])
+    assert warning.startswith(f"segment tail: {two.sum()} frame(s) whose tags disagree with "
+                              "no single tag to blame")
+
+
 def test_a_body_without_segments_gives_an_empty_table():
     table = segments_table(dataclasses.replace(TAILED.body, segments=()), [], np.arange(5),
                            500.0)
