@@ -189,9 +189,9 @@ def test_resume_after_simulated_kill(studio, copy):
     for name in manifest.stages.pop("kinematics")["outputs"]:
         (copy / "t1" / name).unlink()
     manifest.record("poses", manifest.stages["poses"]["key"], ["poses.parquet",
-                                                              "body.parquet"])
+                                                              "body.parquet", "segments.parquet"])
     manifest = Manifest.read(copy / "t2")
-    manifest.record("poses", "", ["poses.parquet", "body.parquet"])
+    manifest.record("poses", "", ["poses.parquet", "body.parquet", "segments.parquet"])
     junk = [copy / "t2" / ".x.part.parquet", copy / "t2" / ".body.k3j2.parquet.part.parquet",
             copy / ".calibration.abc.parquet.part.parquet"]
     for path in junk:

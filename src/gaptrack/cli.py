@@ -525,7 +525,7 @@ def reconstruct(
         return
     if calibration is None:
         raise typer.BadParameter("give --calibration for a single trial's videos")
-    names = ["detections.parquet", "poses.parquet", "body.parquet"]
+    names = ["detections.parquet", "poses.parquet", "body.parquet", "segments.parquet"]
     if gap_length_m is not None:
         names += ["kinematics.parquet", "trial.parquet"]
     for name in names + (["recording.rrd"] if recording else []):

@@ -579,8 +579,10 @@ def _outlier_warnings(body_rows: list[dict]) -> list[str]:
 
 def trial_kinematics(body_table: pd.DataFrame, config: PipelineConfig, *,
                      gap_length_m: float, trial_name: str = "trial",
-                     individual: str = "") -> tuple[pd.DataFrame, pd.DataFrame]:
-    """The ``kinematics`` and one-row ``trial`` tables of a body table (gaptrack.kinematics)."""
+                     individual: str = "", segments: pd.DataFrame | None = None
+                     ) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The ``kinematics`` and one-row ``trial`` tables of a body table (gaptrack.kinematics);
+    with the trial's ``segments`` table, the trial's tail kinematics too."""
     from gaptrack.kinematics import ClassifyOptions, classify_trial, kinematics
     from gaptrack.kinematics.classify import leave_out_high_rms
 
@@ -589,7 +591,7 @@ def trial_kinematics(body_table: pd.DataFrame, config: PipelineConfig, *,
     trial = classify_trial(body_table, trial=trial_name, fps=config.fps, model=config.body,
                            gap_length_m=gap_length_m, gap_depth_m=config.track.gap_depth_m,
                            track_width_m=config.track.width_m, options=options,
-                           individual=individual)
+                           individual=individual, segments=segments)
     return kin, trial
 
 
@@ -619,7 +621,8 @@ def reconstruct_trial(videos: Sequence[str | Path], cameras: Sequence[Camera],
     kin = trial = None
     if gap_length_m is not None:
         kin, trial = trial_kinematics(body, config, gap_length_m=gap_length_m,
-                                      trial_name=trial_name, individual=individual)
+                                      trial_name=trial_name, individual=individual,
+                                      segments=segments)
     return TrialResult(detections, poses, body, warnings + pose_warnings, kin, trial,
                        dict(config.frame_offsets), individual if config.individuals else "",
                        segments)

@@ -33,8 +33,7 @@ from numpy.typing import NDArray
 from gaptrack.body.model import RigidBody, Segment, segment_rotation
 from gaptrack.geometry.camera import Camera
 from gaptrack.io.tables import SEGMENTS
-from gaptrack.kinematics.series import _gradient as _time_derivative
-from gaptrack.kinematics.series import _moving_mean
+from gaptrack.kinematics.series import gradient, moving_mean
 from gaptrack.reconstruct.pose import (
     _BLAME_FLOOR_PX,
     _BLAME_RATIO,
@@ -161,7 +160,7 @@ def segments_table(body: RigidBody, fits: Sequence[SegmentFit], frames: NDArray,
             "frame": frames, "time_s": frames / fps, "segment": segment.name,
             "angle_deg": angle_deg, "lateral_deg": np.degrees(angles[:, 0]),
             "twist_deg": np.degrees(angles[:, 2]),
-            "angular_velocity_deg_s": _moving_mean(_time_derivative(angle_deg, 1.0 / fps)),
+            "angular_velocity_deg_s": moving_mean(gradient(angle_deg, 1.0 / fps)),
             "n_tags": fit.n_tags, "n_cameras": fit.n_cameras,
             "reproj_rms_px": fit.reproj_rms_px, "sd_angle_deg": np.degrees(fit.sd_angle_rad)}))
     table = pd.concat(parts, ignore_index=True) if parts else empty_segments_table()

@@ -363,7 +363,8 @@ class _TrialRun:
         trial = self.task.trial
         kin, table = trial_kinematics(self.table("body"), self.config,
                                       gap_length_m=trial.gap_length_m, trial_name=trial.name,
-                                      individual=self.individual)
+                                      individual=self.individual,
+                                      segments=self.table("segments"))
         self.write("kinematics", kin)
         self.write("trial", table.assign(condition=trial.condition))
         warning = gap_length_warning(trial.gap_length_m, self.config.body.template.length_m)
