@@ -181,10 +181,14 @@ def test_tail_columns_and_max_pitch_near_the_edge():
     assert np.isnan([plain.tail_actuation_s, plain.tail_peak_speed_deg_s,
                      plain.pitch_before_actuation_deg, plain.pitch_after_actuation_deg]).all()
     assert plain.max_pitch_near_edge_deg == row.max_pitch_near_edge_deg
-    # a rejected trial keeps NaN
+    # a rejected trial keeps its measurements, like its initial conditions (its status
+    # keeps it out of the statistics)
     wall = body.copy()
     wall[["com_y_m", "head_y_m"]] += 0.5
-    rejected = _classify(ROBOT, wall, spec.gap_length_m,
-                         segments=_tail_segments(len(body), t0, 0.1, seed=4))
-    assert rejected.status == "rejected"
-    assert np.isnan([rejected.tail_actuation_s, rejected.max_pitch_near_edge_deg]).all()
+    noisy = _tail_segments(len(body), t0, 0.1, seed=4)
+    rejected = _classify(ROBOT, wall, spec.gap_length_m, segments=noisy)
+    accepted = _classify(ROBOT, body, spec.gap_length_m, segments=noisy)
+    assert rejected.status == "rejected" and accepted.status == "ok"
+    for column in ("tail_actuation_s", "tail_peak_speed_deg_s", "pitch_before_actuation_deg",
+                   "pitch_after_actuation_deg", "max_pitch_near_edge_deg"):
+        assert np.isfinite(rejected[column]) and rejected[column] == accepted[column], column

@@ -155,7 +155,7 @@ def classify_trial(body: pd.DataFrame, *, trial: str, fps: float, model: RigidBo
 
     ``body`` is a ``body`` table; its ``reproj_rms_px`` and ``single_camera`` columns,
     where present, tell which frames are measured. ``segments`` (a ``segments`` table)
-    gives an accepted trial its tail columns (:mod:`gaptrack.kinematics.tail`; NaN without
+    gives the trial its tail columns (:mod:`gaptrack.kinematics.tail`; NaN without
     a tail or its actuation), its frames above ``max_reproj_rms_px`` left out;
     ``max_pitch_near_edge_deg`` is filled for every accepted trial. Raises ConfigError
     for a finite gap without a positive finite ``gap_depth_m`` (the floor test needs it).
@@ -284,9 +284,7 @@ def classify_trial(body: pd.DataFrame, *, trial: str, fps: float, model: RigidBo
                   "the tag was lost before the outcome")
     else:
         reason = ""
-    if reason:
-        row.update(status="rejected", reason=reason)
-        return _finish(row)
+    # measured like the initial conditions, kept in a rejected trial's row too
     near_edge = moving_mean(np.degrees(raw["pitch"]))[k_e:ic.omega_stop]
     if np.isfinite(near_edge).any():
         row["max_pitch_near_edge_deg"] = float(np.nanmax(near_edge))
@@ -299,6 +297,8 @@ def classify_trial(body: pd.DataFrame, *, trial: str, fps: float, model: RigidBo
                     "tail_peak_speed_deg_s": tail.peak_speed_deg_s,
                     "pitch_before_actuation_deg": tail.pitch_before_deg,
                     "pitch_after_actuation_deg": tail.pitch_after_deg})
+    if reason:
+        row.update(status="rejected", reason=reason)
     return _finish(row)
 
 
