@@ -42,6 +42,8 @@ def test_seven_animals_differ_as_the_papers_do():
         assert abs(x) <= 0.003 and abs(y) <= 0.002
         assert z == pytest.approx(body.thickness_m / 2 + 0.0005, abs=5e-7)
     assert animal_individuals() == animals  # drawn once, with a fixed seed
+    # a smaller study has the same first animals
+    assert animal_individuals(2) == {k: animals[k] for k in ("A1", "A2")}
 
 
 def test_two_animals_two_gaps_each_trial_just_long_enough():

@@ -142,20 +142,20 @@ def animal_individuals(n: int = 7, *, seed: int = 0,
     """
     rng = np.random.default_rng(seed)
     ids = np.setdiff1d(code_list("master"), [*MARKER_IDS, ROBOT.body.tag_id])
-    tag_ids = rng.choice(ids, size=n, replace=False)
-    lengths = rng.normal(0.046, 0.002, size=n)
+    tag_ids = rng.permutation(ids)
     out = {}
-    for k in range(n):
-        scale = lengths[k] / body.length_m
+    for k in range(n):  # one individual's draws at a time: the first k are any n's first k
+        length = float(rng.normal(0.046, 0.002))
+        scale = length / body.length_m
         thickness = body.thickness_m * scale
         offset = (rng.uniform(-0.003, 0.003), rng.uniform(-0.002, 0.002),
                   thickness / 2 + 0.0005)
-        template = replace(body.template, length_m=float(lengths[k]),
+        template = replace(body.template, length_m=length,
                            mass_kg=body.template.mass_kg * scale ** 3,
                            hip_height_m=body.template.hip_height_m * scale)
-        out[f"A{k + 1}"] = replace(body, length_m=float(lengths[k]),
-                                   width_m=body.width_m * scale, thickness_m=thickness,
-                                   template=template, tag_id=int(tag_ids[k]),
+        out[f"A{k + 1}"] = replace(body, length_m=length, width_m=body.width_m * scale,
+                                   thickness_m=thickness, template=template,
+                                   tag_id=int(tag_ids[k]),
                                    tag_offset_m=tuple(round(float(v), 6) for v in offset))
     return out
 
