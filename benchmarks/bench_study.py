@@ -46,22 +46,24 @@ class PartResult:
     part: StudyPart
     folder: Path
     table: pd.DataFrame
-    com_error_mm: np.ndarray
+    com_error_mm: np.ndarray  # (F, 2): error, cameras seeing the body
     times: dict[str, float]
     summary: dict
     comparisons: pd.DataFrame
 
 
 def com_errors_mm(studio: Path, result: Path, trial: str) -> np.ndarray:
-    """Per reconstructed frame, the CoM's distance from the truth (mm), shape (F,)."""
+    """Per reconstructed frame, the CoM's distance from the truth (mm) and the cameras
+    that saw the body, shape (F, 2)."""
     body = result / trial / "body.parquet"
     if not body.exists():
-        return np.empty(0)
-    got = pd.read_parquet(body).set_index("frame")[COM]
+        return np.empty((0, 2))
+    got = pd.read_parquet(body).set_index("frame")
     truth = read_table(studio / "trials" / trial / "truth" / "body.parquet", TRUTH_BODY)
     truth = truth.set_index("frame")[COM].reindex(got.index)
-    err = 1e3 * np.linalg.norm((got - truth).to_numpy(), axis=1)
-    return err[np.isfinite(err)]
+    err = 1e3 * np.linalg.norm((got[COM] - truth).to_numpy(), axis=1)
+    both = np.column_stack([err, got.n_cameras.to_numpy(float)])
+    return both[np.isfinite(err)]
 
 
 def run_part(part: StudyPart, base: Path, jobs: int) -> PartResult:
@@ -92,9 +94,9 @@ def run_part(part: StudyPart, base: Path, jobs: int) -> PartResult:
                      "identified": "" if got is None else got.individual,
                      "truth_outcome": truth.outcome,
                      "outcome": "" if got is None else got.outcome,
-                     "com_err_max_mm": err.max() if err.size else np.nan})
+                     "com_err_max_mm": err[:, 0].max() if err.size else np.nan})
     return PartResult(part, studio, pd.DataFrame(rows),
-                      np.concatenate(errors) if errors else np.empty(0),
+                      np.concatenate(errors) if errors else np.empty((0, 2)),
                       {"render_s": t_render, "reconstruct_s": t_reconstruct,
                        "summarize_s": t_summarize}, summary,
                       pd.read_csv(report / "comparisons.csv"))
@@ -121,9 +123,12 @@ def part_lines(r: PartResult) -> list[str]:
                      f"none): {len(right)} of {n} trials; {whole} of "
                      f"{len(r.part.individuals)} individuals in every trial")
     if r.com_error_mm.size:
-        lines.append(f"- CoM error vs truth over {r.com_error_mm.size} reconstructed "
-                     f"frames: max {r.com_error_mm.max():.2f} mm, mean "
-                     f"{r.com_error_mm.mean():.2f} mm")
+        err, cameras = r.com_error_mm.T
+        lines.append(f"- CoM error vs truth over {err.size} reconstructed frames: max "
+                     f"{err.max():.2f} mm, mean {err.mean():.2f} mm; on the "
+                     f"{(cameras >= 2).sum()} frames seen by 2 or more cameras max "
+                     f"{err[cameras >= 2].max():.2f} mm, mean {err[cameras >= 2].mean():.2f} "
+                     f"mm (a single view fixes depth poorly)")
     per = r.times["render_s"] / n, r.times["reconstruct_s"] / n
     lines += [f"- wall time: render {r.times['render_s']:.0f} s ({per[0]:.1f} s/trial), "
               f"reconstruct {r.times['reconstruct_s']:.0f} s ({per[1]:.1f} s/trial), "
@@ -206,7 +211,7 @@ def main() -> None:
     ok = sum(int((r.table.status == "ok").sum()) for r in results)
     agree = sum(int(((r.table.status == "ok") & (r.table.outcome == r.table.truth_outcome))
                     .sum()) for r in results)
-    errs = np.concatenate([r.com_error_mm for r in results])
+    errs = np.concatenate([r.com_error_mm for r in results])[:, 0]
     print("\nRow for docs/benchmarks.md:\n")
     print(f"| {started:%Y-%m-%d} | {code} | `{command}` | {n} | {ok} | {agree} | "
           f"{errs.max():.2f} / {errs.mean():.2f} | "
