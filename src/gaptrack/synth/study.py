@@ -8,10 +8,11 @@ individuals), simulated with :func:`gaptrack.synth.studio.simulate_session`.
   (4.6 +- 0.2 cm, drawn once; width, thickness and hip height scale with the length, mass
   with its cube); gap lengths 0.2-1.0 nominal body lengths (``b = 5 cm``, so the same
   gaps in metres for every animal, as in the paper) and a cliff. Each trial draws its
-  approach speed (61 +- 16 cm/s, kept to the reported 37-100 cm/s), pitch (12 +- 4 deg,
-  kept to 3-24 deg) and angle of incidence (7 +- 8 deg, either side) from the paper's
-  reported distributions (sections 3.1, 3.3, 2.5), so that at the middle gaps some trials
-  traverse and some fall.
+  approach speed (61 +- 16 cm/s, kept to the reported 37-100 cm/s) and pitch (12 +- 4 deg,
+  kept to 3-24 deg) from the paper's reported distributions (sections 3.1, 3.3), so that
+  at the middle gaps some trials traverse and some fall. The paper gives no spread of the
+  animals' angle of incidence; its 7 +- 8 deg between heading and body yaw (section 2.5)
+  stands in for it (either side, at most 25 deg).
 * **Robot** (:func:`robot_design`): one individual, the five running speeds of section
   2.6 (78 +- 15 ... 200 +- 12 cm/s) times gaps of 0.2-1.0 body lengths, perpendicular
   approach, pitch 1 +- 3 deg.
@@ -161,7 +162,7 @@ def animal_individuals(n: int = 7, *, seed: int = 0,
 
 
 def _animal_spec(rng: np.random.Generator, gap_m: float) -> TrialSpec:
-    """One animal approach drawn from the paper's reported distributions."""
+    """One animal approach drawn from the paper's reported distributions (module notes)."""
     speed = float(np.clip(rng.normal(0.61, 0.16), 0.37, 1.00))
     pitch_deg = float(np.clip(rng.normal(12.0, 4.0), 3.0, 24.0))
     incidence_deg = float(np.clip(abs(rng.normal(7.0, 8.0)), 0.0, 25.0))
