@@ -37,6 +37,8 @@ from gaptrack.synth.studio import RenderSettings
 from gaptrack.synth.study import PARTS, StudyPart, study_design
 
 COM = ["com_x_m", "com_y_m", "com_z_m"]
+SHOWN = ["comparison", "metric", "test", "ran", "statistic", "p", "n_trials", "note"]
+"""The columns of comparisons.csv the worked example shows."""
 
 
 @dataclass
@@ -64,6 +66,15 @@ def com_errors_mm(studio: Path, result: Path, trial: str) -> np.ndarray:
     err = 1e3 * np.linalg.norm((got[COM] - truth).to_numpy(), axis=1)
     both = np.column_stack([err, got.n_cameras.to_numpy(float)])
     return both[np.isfinite(err)]
+
+
+def read_comparisons(path: Path) -> pd.DataFrame:
+    """``summarize``'s comparisons.csv; with no comparison at all (no accepted trial with
+    an outcome) the file is empty, read as a table without rows."""
+    try:
+        return pd.read_csv(path)
+    except pd.errors.EmptyDataError:
+        return pd.DataFrame(columns=SHOWN)
 
 
 def run_part(part: StudyPart, base: Path, jobs: int) -> PartResult:
@@ -99,7 +110,7 @@ def run_part(part: StudyPart, base: Path, jobs: int) -> PartResult:
                       np.concatenate(errors) if errors else np.empty((0, 2)),
                       {"render_s": t_render, "reconstruct_s": t_reconstruct,
                        "summarize_s": t_summarize}, summary,
-                      pd.read_csv(report / "comparisons.csv"))
+                      read_comparisons(report / "comparisons.csv"))
 
 
 def part_lines(r: PartResult) -> list[str]:
@@ -137,12 +148,13 @@ def part_lines(r: PartResult) -> list[str]:
     if len(rejected):
         lines += ["Rejected or failed:", "",
                   *(f"- {x.trial}: {x.reason}" for x in rejected.itertuples()), ""]
-    shown = r.comparisons[["comparison", "metric", "test", "ran", "statistic", "p",
-                           "n_trials", "note"]]
+    shown = r.comparisons[SHOWN]
     lines += [f"### `summarize` report ({r.folder.name}/summary/summary.md)", "",
               *("#" + line if line.startswith("#") else line for line in
                 (r.folder / "summary" / "summary.md").read_text().splitlines()), "",
-              "### comparisons.csv", "", shown.round(4).to_markdown(index=False), "",
+              "### comparisons.csv", "",
+              shown.round(4).to_markdown(index=False) if len(shown) else "(empty: no test)",
+              "",
               "### Files written by `summarize`", "",
               *(f"- `{Path(f).relative_to(r.folder)}`" for f in r.summary["files"]), ""]
     return lines
