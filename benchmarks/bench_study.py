@@ -150,7 +150,7 @@ def part_lines(r: PartResult) -> list[str]:
                   *(f"- {x.trial}: {x.reason}" for x in rejected.itertuples()), ""]
     shown = r.comparisons[SHOWN]
     lines += [f"### `summarize` report ({r.folder.name}/summary/summary.md)", "",
-              *("#" + line if line.startswith("#") else line for line in
+              *("##" + line if line.startswith("#") else line for line in
                 (r.folder / "summary" / "summary.md").read_text().splitlines()), "",
               "### comparisons.csv", "",
               shown.round(4).to_markdown(index=False) if len(shown) else "(empty: no test)",
