@@ -15,6 +15,7 @@ from gaptrack.synth.scenes import MARKER_IDS
 from gaptrack.synth.study import (
     APPROACH_FRAMES,
     OUTCOME_MARGIN_FRAMES,
+    TAILED_GAPS_BL,
     animal_design,
     animal_individuals,
     robot_design,
@@ -75,7 +76,12 @@ def test_robot_cells_and_parts():
                                            "robot-s0-g1-1"]
     assert all(spec.speed_m_s == 2.0 and spec.heading == 0 for _, spec in part.trials)
     assert part.individuals == {} and part.body_length_m == ROBOT.body.length_m
-    with pytest.raises(ConfigError, match="tailed-robot studio preset"):
-        study_design(["tailed-robot"])
+    tailed = study_design(["tailed-robot"])[0]
+    names = [n for n, _ in tailed.trials]
+    assert len(names) == 2 * len(TAILED_GAPS_BL) and names[:2] == ["tail-on-g0-0",
+                                                                    "tail-off-g0-0"]
+    for name, spec in tailed.trials:  # the tail rests before its lead, then the encounter
+        assert spec.tail_actuated == name.startswith("tail-on")
+        assert spec.encounter_fraction * spec.n_frames == pytest.approx(110)
     with pytest.raises(ConfigError, match="unknown study part"):
         study_design(["fish"])

@@ -16,8 +16,8 @@ individuals), simulated with :func:`gaptrack.synth.studio.simulate_session`.
 * **Robot** (:func:`robot_design`): one individual, the five running speeds of section
   2.6 (78 +- 15 ... 200 +- 12 cm/s) times gaps of 0.2-1.0 body lengths, perpendicular
   approach, pitch 1 +- 3 deg.
-* **Tailed robot** (:func:`tailed_robot_design`): tail on vs off at four gaps (section
-  2.4.3); waits for the tailed-robot studio preset.
+* **Tailed robot** (:func:`tailed_robot_design`): tail on vs off at four gaps of 0.8-1.4
+  body lengths (section 2.4.3), 190 +- 16 cm/s.
 
 Every trial is as short as the studio's truth allows (:func:`short_trial`):
 ``APPROACH_FRAMES`` frames before the head reaches the near edge (the classifier needs 20),
@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from gaptrack.errors import ConfigError
-from gaptrack.synth.presets import ANIMAL, ROBOT, BodySpec, StudioPreset
+from gaptrack.synth.presets import ANIMAL, ROBOT, TAILED_ROBOT, BodySpec, StudioPreset
 from gaptrack.synth.scenes import MARKER_IDS
 from gaptrack.synth.studio import RenderSettings, simulate_session
 from gaptrack.synth.trial import TrialSpec, simulate_motion
@@ -53,6 +53,11 @@ ANIMAL_NOMINAL_LENGTH_M = 0.05
 """The paper's ``b ~ 5 cm`` of the animal gap lengths (section 2.3)."""
 ROBOT_GAPS_BL = (0.2, 0.4, 0.6, 0.8, 1.0)
 """Robot gap lengths in body lengths (section 2.6)."""
+TAILED_GAPS_BL = (0.8, 1.0, 1.2, 1.4)
+"""Tailed-robot gap lengths in body lengths (the finite gaps of section 2.4.3's tail-on set)."""
+TAILED_APPROACH_FRAMES = 110
+"""Frames before the encounter of a tailed-robot trial: 60 ms of rest, the tail's 140 ms
+lead and 20 ms to spare."""
 ROBOT_SPEEDS_M_S = ((0.78, 0.15), (1.20, 0.17), (1.70, 0.18), (1.90, 0.10), (2.00, 0.12))
 """The robot's five running speeds, mean and s.d. (m/s; section 2.6)."""
 
@@ -217,20 +222,31 @@ def robot_design(speeds_m_s: Sequence[tuple[float, float]] = ROBOT_SPEEDS_M_S,
     return StudyPart("robot", ROBOT, tuple(trials), b, gaps_bl=gaps)
 
 
-def tailed_robot_design(trials_per_cell: int = 1, *, seed: int = 2) -> StudyPart:
-    """The tailed-robot experiment (section 2.4.3): tail on vs off at four gaps.
+def tailed_robot_design(gaps_bl: Sequence[float] = TAILED_GAPS_BL, trials_per_cell: int = 1,
+                        *, seed: int = 2, max_frames: int = MAX_FRAMES) -> StudyPart:
+    """The tailed-robot experiment (section 2.4.3): tail on vs off over the same gaps.
 
-    TAILED-ROBOT PART, filled in once the tailed-robot studio preset is merged: the
-    tailed robot at 190 +- 16 cm/s over four gaps, each ``trials_per_cell`` times with the
-    tail actuated and as many without (trial condition ``tail-on`` / ``tail-off``).
-
-    Raises
-    ------
-    ConfigError
-        Always, until then.
+    The tailed robot runs perpendicular to the gap at 190 +- 16 cm/s, each gap
+    ``trials_per_cell`` times with the tail actuated (condition ``tail on``; approach pitch
+    -4 +- 3 deg before the swing, which lifts it by the tail's 12 deg) and as many at rest
+    (``tail off``; pitch 1 +- 3 deg, the untailed robot's). The approach is
+    ``TAILED_APPROACH_FRAMES`` long, so that the tail rests before its 140 ms lead. Trials
+    are named ``tail-<on|off>-g<gap index>-<repeat>``.
     """
-    raise ConfigError("the tailed-robot part of the study needs the tailed-robot studio "
-                      "preset (not merged yet)", hint="run the animal and robot parts")
+    rng = np.random.default_rng(seed)
+    b = TAILED_ROBOT.body.length_m
+    trials, gaps = [], {}
+    for g, gap_bl in enumerate(gaps_bl):
+        for actuated in (True, False):
+            for r in range(trials_per_cell):
+                pitch = rng.normal(-4.0, 3.0) if actuated else rng.normal(1.0, 3.0)
+                spec = TrialSpec(gap_bl * b, float(rng.normal(1.90, 0.16)), np.radians(pitch),
+                                 phase=rng.uniform(0, 2 * np.pi), tail_actuated=actuated)
+                trial = f"tail-{'on' if actuated else 'off'}-g{g}-{r}"
+                trials.append((trial, short_trial(spec, TAILED_ROBOT, max_frames=max_frames,
+                                                  approach_frames=TAILED_APPROACH_FRAMES)))
+                gaps[trial] = float(gap_bl)
+    return StudyPart("tailed-robot", TAILED_ROBOT, tuple(trials), b, gaps_bl=gaps)
 
 
 PARTS = ("animal", "robot", "tailed-robot")
@@ -251,11 +267,23 @@ def study_design(parts: Sequence[str] = ("animal", "robot"), trials_per_cell: in
         else animal_design(trials_per_cell=trials_per_cell),
         "robot": lambda: robot_design(ROBOT_SPEEDS_M_S[-1:], (0.2, 1.0), trials_per_cell)
         if quick else robot_design(trials_per_cell=trials_per_cell),
-        "tailed-robot": lambda: tailed_robot_design(trials_per_cell),
+        "tailed-robot": lambda: tailed_robot_design((1.0,), trials_per_cell) if quick
+        else tailed_robot_design(trials_per_cell=trials_per_cell),
     }
     return [make[p]() for p in parts]
 
 
-__all__ = ["ANIMAL_GAPS_BL", "PARTS", "ROBOT_GAPS_BL", "ROBOT_SPEEDS_M_S", "StudyPart",
-           "animal_design", "animal_individuals", "robot_design", "short_trial",
-           "study_design", "tailed_robot_design"]
+__all__ = [
+    "ANIMAL_GAPS_BL",
+    "PARTS",
+    "ROBOT_GAPS_BL",
+    "ROBOT_SPEEDS_M_S",
+    "TAILED_GAPS_BL",
+    "StudyPart",
+    "animal_design",
+    "animal_individuals",
+    "robot_design",
+    "short_trial",
+    "study_design",
+    "tailed_robot_design",
+]
