@@ -89,7 +89,8 @@ def run_part(part: StudyPart, base: Path, jobs: int) -> PartResult:
     reports = reconstruct_session(config, result, force=True, jobs=jobs, recording=False)
     t_reconstruct = time.perf_counter() - t0
     t0 = time.perf_counter()
-    summary = summarize([result], report, body_length_m=part.body_length_m, force=True)
+    summary = summarize([result], report, body_length_m=part.body_length_m, force=True,
+                        config=config)
     t_summarize = time.perf_counter() - t0
     trials = pd.read_parquet(result / "trials.parquet").set_index("trial")
     rows, errors = [], []
