@@ -608,7 +608,7 @@ def write_recording(path: str | Path, *, cameras: Sequence[Camera], config: Pipe
     segments : ``segments`` table of the body's hinged segments (``config.body.segments``,
         e.g. the tail), drawn as a line from the hinge at the fitted angle
         (``world/segments/<name>``) with the angle plotted (``plots/segments/<name>``);
-        default ``result.segments`` if it has one, else the ``segments.parquet`` beside
+        default ``result.segments`` if it has rows, else the ``segments.parquet`` beside
         ``path`` (the trial folder) if there is one.
 
     Returns
@@ -643,6 +643,8 @@ def write_recording(path: str | Path, *, cameras: Sequence[Camera], config: Pipe
         trial_info = result.trial.iloc[0].to_dict()
     if segments is None:
         segments = getattr(result, "segments", None)
+        if segments is not None and segments.empty:  # no rows: the file may have them
+            segments = None
     if segments is None and (path.parent / "segments.parquet").exists():
         segments = read_table(path.parent / "segments.parquet", SEGMENTS)
     shown_segments = segment_names(config, segments)
