@@ -3,7 +3,7 @@ the untailed robot's, on studio sessions reconstructed against the truth.
 
 Run from the repository root (renders, then reconstructs; about 15 minutes on 2 cores)::
 
-    python benchmarks/bench_tail.py [--frames 200] [--supersample 2] [--jobs 2] [--out DIR]
+    python benchmarks/bench_tail.py [--frames 220] [--supersample 2] [--jobs 2] [--out DIR]
 
 Renders the same trials (a 1 body-length gap at the paper's 1.9 m/s) three ways: the
 tailed robot with its tail actuated, with its tail at rest, and the plain robot; each
@@ -11,7 +11,7 @@ session is calibrated from its own rendered Lego grid and reconstructed by the s
 API. Prints a Markdown report: the tail angle's error against the truth (every frame
 with a fitted tail), the actuation onset, peak speed and body pitch around the swing
 against the truth, and the CoM and pitch errors of the tailed sessions beside the plain
-robot's on the frames that both track.
+robot's (rendered in the tailed robot's views) on the frames that both track.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import argparse
 import platform
 import tempfile
 import time
+from dataclasses import replace
 from datetime import date
 from pathlib import Path
 
@@ -49,7 +50,7 @@ def _specs(frames: int, tail: bool | None, n: int) -> list[tuple[str, TrialSpec]
     out = []
     for k in range(n):
         extra = {} if tail is None else {"tail_actuated": tail}
-        spec = TrialSpec(0.25, 1.9, np.radians(-2.0), n_frames=frames, encounter_fraction=0.6,
+        spec = TrialSpec(0.25, 1.9, np.radians(-2.0), n_frames=frames, encounter_fraction=0.5,
                          phase=1.3 * k, **extra)
         out.append((f"t{k}", spec))
     return out
@@ -154,7 +155,7 @@ def report(sessions: dict, args) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=200)
+    parser.add_argument("--frames", type=int, default=220)
     parser.add_argument("--trials", type=int, default=2)
     parser.add_argument("--supersample", type=int, default=2)
     parser.add_argument("--jobs", type=int, default=2)
@@ -162,9 +163,12 @@ def main() -> None:
     args = parser.parse_args()
     root = args.out or Path(tempfile.mkdtemp(prefix="bench-tail-"))
     sessions = {}
-    for name, preset, tail in (("tail on", PRESETS["tailed-robot"], True),
-                               ("tail off", PRESETS["tailed-robot"], False),
-                               ("plain robot", PRESETS["robot"], None)):
+    tailed = PRESETS["tailed-robot"]
+    # the plain robot in the tailed robot's wider views, so that the tags' pixel sizes match
+    plain = replace(PRESETS["robot"], view_scale_m=tailed.view_scale_m,
+                    camera_distance_m=tailed.camera_distance_m)
+    for name, preset, tail in (("tail on", tailed, True), ("tail off", tailed, False),
+                               ("plain robot", plain, None)):
         sessions[name] = _session(name.replace(" ", "-"), preset, tail, args, root)
     print(report(sessions, args))
 

@@ -207,8 +207,12 @@ TAILED_ROBOT = replace(
     ROBOT, name="tailed-robot",
     body=replace(ROBOT.body, tag_id=2615, tag_offset_m=(0.075, 0.0, 0.023),
                  extra_tags=(TagSpec(1039, 0.050, (-0.05, 0.045, 0.023)),), tail=ROBOT_TAIL),
+    view_scale_m=1.5, camera_distance_m=2.6,
 )
-"""The robot's scene with the front-shell tag 2615, the servo-side tag 1039 and a tail."""
+"""The robot's scene with the front-shell tag 2615, the servo-side tag 1039 and a tail; the
+cameras see 1.36 times as far (same angles, set back): the tail's actuation 140 ms before
+the edge, at 1.9 m/s, happens with the CoM 0.39 m before it, where the robot's views do not
+reach yet (they pose the body from 0.33 m)."""
 
 PRESETS: dict[str, StudioPreset] = {p.name: p for p in (ANIMAL, ROBOT, TAILED_ROBOT)}
 
