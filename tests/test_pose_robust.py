@@ -95,7 +95,7 @@ def test_a_tag_displaced_in_every_camera_is_left_out(monkeypatch, config, bad):
     R, p = _random_poses(rng, n)
     uv = _corners(ROBOT_CAMERAS, config, R, p, rng, 0.2)
     uv[:, :, 4 * bad:4 * bad + 4] += [20.0, 0.0]
-    _, body, warnings = _estimate(monkeypatch, ROBOT_CAMERAS, config,
+    _, body, warnings, _ = _estimate(monkeypatch, ROBOT_CAMERAS, config,
                                   _detections(ROBOT_CAMERAS, config, uv), n)
     assert body.n_tags.tolist() == [len(config.body.tags)] * n
     assert body.n_tags_dropped.tolist() == [1] * n
@@ -146,7 +146,7 @@ def test_two_disagreeing_tags_with_no_one_to_blame_keep_their_error(monkeypatch)
     uv = _corners(ROBOT_CAMERAS, TAILED, R, p, rng, 0.2)
     wrong = _corners(ROBOT_CAMERAS, TAILED, R, p + np.array([0.02, 0.0, 0.0]), rng, 0.2)
     uv[:, :, 4:] = wrong[:, :, 4:]
-    poses, body, warnings = _estimate(monkeypatch, ROBOT_CAMERAS, TAILED,
+    poses, body, warnings, _ = _estimate(monkeypatch, ROBOT_CAMERAS, TAILED,
                                       _detections(ROBOT_CAMERAS, TAILED, uv), n)
     assert (body.n_tags_dropped == 0).all()
     assert (body.reproj_rms_px > 5).all()
@@ -202,7 +202,7 @@ def test_a_face_on_tag_in_one_camera_never_flips_its_pitch(monkeypatch, seed):
     scatter as their reported s.d. says (the code before took the mirror image in 22 %
     of the single-camera frames, 4.5 degrees scatter against 1.2 reported)."""
     det, R_true, both = _face_on_trial(seed)
-    poses, body, warnings = _estimate(monkeypatch, [TOP, SIDE], ANIMAL, det, len(both))
+    poses, body, warnings, _ = _estimate(monkeypatch, [TOP, SIDE], ANIMAL, det, len(both))
     true_pitch = np.degrees(matrix_to_euler(R_true)[1])
     expected_warnings = []
     for name, table in (("tag 2615", poses), ("body", body)):
@@ -228,7 +228,7 @@ def test_ambiguous_frames_with_no_neighbour_to_decide_have_no_pose(monkeypatch):
     frame gets a pose (rather than a coin flip of the noise), and the warning says so."""
     det, R_true, _ = _face_on_trial(3, n=40, every=1)
     det = det[det.camera == "dorsal1"]
-    poses, body, warnings = _estimate(monkeypatch, [TOP, SIDE], ANIMAL, det, len(R_true))
+    poses, body, warnings, _ = _estimate(monkeypatch, [TOP, SIDE], ANIMAL, det, len(R_true))
     assert body.pitch_deg.isna().all() and poses.pitch_deg.isna().all()
     assert (body.n_tags == 1).all() and (body.n_cameras == 0).all()
     assert warnings[0] == (

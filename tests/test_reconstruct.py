@@ -193,7 +193,7 @@ def test_two_tag_body_through_the_pose_solver(monkeypatch):
                 if name in cams:
                     sightings[f].append(Sighting(name, tag.corners(), uv))
     by_camera = {name: Path(f"{name}.mp4") for name in cams}
-    _, table, warnings = run.estimate_poses(pd.DataFrame(rows), by_camera,
+    _, table, warnings, _ = run.estimate_poses(pd.DataFrame(rows), by_camera,
                                             list(cams.values()), config)
     assert table.n_tags.tolist() == [2, 1, 1, 2, 0]
     assert table.loc[4, "n_cameras"] == 0 and np.isnan(table.loc[4, "com_x_m"])

@@ -140,7 +140,7 @@ def test_poses_fitted_segment_by_segment_equal_one_fit_of_all(animal_short):
     det = pd.concat([det, det[(det.camera == "dorsal1") & (det.frame == 3)]],
                     ignore_index=True)  # an ID twice in one frame: warned about, not used
     by_camera = {Path(v).stem: Path(v) for v in videos}
-    poses, body, warnings = estimate_poses(det, by_camera, cameras, shifted)
+    poses, body, warnings, _ = estimate_poses(det, by_camera, cameras, shifted)
     assert warnings and "duplicate" in warnings[0]
     solver = PoseSolver(by_camera, cameras, shifted)
     ranges = [("dorsal2", (20, None)), ("dorsal1", (0, 12)), ("dorsal2", (0, 20)),

@@ -428,8 +428,7 @@ def test_the_trial_tables_and_the_body_pose_unchanged_by_the_tail(monkeypatch, s
     both = pd.concat([body_det, _detections(segment.tags, tail_uv)], ignore_index=True)
     monkeypatch.setattr(run, "probe", lambda path: type("Info", (), {"n_frames": n}))
     by_camera = {c.name: Path(f"{c.name}.mp4") for c in CAMERAS}
-    poses, body, warnings, segments = run.estimate_poses(both, by_camera, CAMERAS, config,
-                                                         with_segments=True)
+    poses, body, warnings, segments = run.estimate_poses(both, by_camera, CAMERAS, config)
     alone = run.estimate_poses(body_det, by_camera, CAMERAS, config)
     pd.testing.assert_frame_equal(body, alone[1], check_exact=True)
     assert warnings == alone[2] == []
@@ -445,7 +444,7 @@ def test_the_trial_tables_and_the_body_pose_unchanged_by_the_tail(monkeypatch, s
     assert np.abs(segments.lateral_deg - np.degrees(truth[:, 0]))[away].max() < 0.5
     assert np.abs(segments.twist_deg)[away].max() < 0.5
     assert (segments.n_cameras > 0).all()
-    unseen = run.estimate_poses(body_det, by_camera, CAMERAS, config, with_segments=True)[3]
+    unseen = run.estimate_poses(body_det, by_camera, CAMERAS, config)[3]
     assert len(unseen) == n and unseen.angle_deg.isna().all() and (unseen.n_cameras == 0).all()
 
 

@@ -244,21 +244,20 @@ def detect_trial(by_camera: Mapping[str, Path], config: PipelineConfig, *,
 
 
 def estimate_poses(detections: pd.DataFrame, by_camera: Mapping[str, Path],
-                   cameras: Sequence[Camera], config: PipelineConfig, *,
-                   with_segments: bool = False) -> tuple:
+                   cameras: Sequence[Camera], config: PipelineConfig
+                   ) -> tuple[pd.DataFrame, pd.DataFrame, list[str], pd.DataFrame]:
     """Tag and body poses in every trial frame from a trial's detections.
 
     Returns
     -------
     poses, body : the ``poses`` and ``body`` tables (track frame).
     warnings : what could not be computed (duplicate IDs, degenerate frames, unseen body).
-    segments : with ``with_segments`` only, a fourth item: the ``segments`` table.
+    segments : the ``segments`` table (empty for a body without hinged segments).
     """
     solver = PoseSolver(by_camera, cameras, config)
     solver.add(detections)
     poses, body, warnings = solver.finish()
-    return (poses, body, warnings, solver.segments) if with_segments else (poses, body,
-                                                                            warnings)
+    return poses, body, warnings, solver.segments
 
 
 class PoseSolver:
@@ -617,7 +616,7 @@ def reconstruct_trial(videos: Sequence[str | Path], cameras: Sequence[Camera],
         individual = individual or identify_individual(detections, config.individuals)
         config = config.for_individual(individual)
     poses, body, pose_warnings, segments = estimate_poses(detections, by_camera, cameras,
-                                                          config, with_segments=True)
+                                                          config)
     kin = trial = None
     if gap_length_m is not None:
         kin, trial = trial_kinematics(body, config, gap_length_m=gap_length_m,

@@ -353,7 +353,7 @@ class _TrialRun:
             segments = solver.segments
         else:
             poses, body, warnings, segments = estimate_poses(
-                self.table("detections"), by_camera, cameras, self.config, with_segments=True)
+                self.table("detections"), by_camera, cameras, self.config)
         self.write("poses", poses)
         self.write("body", body)
         self.write("segments", segments)
