@@ -34,10 +34,11 @@ import rerun.blueprint as rrb
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
+from gaptrack.body.model import segment_rotation
 from gaptrack.config import PipelineConfig
 from gaptrack.errors import ConfigError, InputError
 from gaptrack.geometry.camera import Camera
-from gaptrack.geometry.rotations import euler_to_matrix, rotation_about
+from gaptrack.geometry.rotations import euler_to_matrix
 from gaptrack.io.atomic import atomic_path
 from gaptrack.io.media import FRAME_STORES, MediaInfo, VideoWriter, iter_frames, probe
 from gaptrack.io.tables import SEGMENTS, read_table
@@ -379,16 +380,6 @@ def segment_length(segment: Any, body_length_m: float) -> float:
     return max((float(np.linalg.norm(c)) for c in centres), default=0.25 * body_length_m)
 
 
-def segment_rotations(angle_deg: NDArray, lateral_deg: NDArray, twist_deg: NDArray
-                      ) -> NDArray[np.float64]:
-    """Segment-to-body rotations ``Rz(lateral) @ Ry(angle) @ Rx(twist)`` (n, 3, 3) from the
-    segments table's angles (n,) (docs/kinematics.md: a positive angle lifts a segment
-    pointing backwards)."""
-    return (rotation_about("z", np.radians(lateral_deg))
-            @ rotation_about("y", np.radians(angle_deg))
-            @ rotation_about("x", np.radians(twist_deg)))
-
-
 def segment_lines(segment: Any, table: pd.DataFrame, frames: NDArray, R: NDArray, com: NDArray,
                   body_length_m: float) -> NDArray[np.float64]:
     """Hinge and tip of a segment in the track frame per trial frame, (n, 2, 3), NaN where
@@ -405,7 +396,7 @@ def segment_lines(segment: Any, table: pd.DataFrame, frames: NDArray, R: NDArray
     lateral = np.zeros(len(frames)) if sagittal else np.nan_to_num(column("lateral_deg", 0.0))
     twist = np.zeros(len(frames)) if sagittal else np.nan_to_num(column("twist_deg", 0.0))
     hinge = np.asarray(segment.hinge, dtype=float)
-    tip = hinge + segment_rotations(angle, lateral, twist) @ np.array(
+    tip = hinge + segment_rotation(*np.radians([lateral, angle, twist])) @ np.array(
         [-segment_length(segment, body_length_m), 0.0, 0.0])            # (n, 3), body frame
     ends = np.stack([np.broadcast_to(hinge, tip.shape), tip], axis=1)    # (n, 2, 3)
     return np.einsum("fij,fkj->fki", R, ends) + com[:, None, :]
